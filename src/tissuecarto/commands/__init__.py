@@ -1,0 +1,1 @@
+"""Subcommands of the ``tissuecarto`` CLI, one module each (see :mod:`tissuecarto.cli`)."""
