@@ -1,0 +1,571 @@
+"""UV maps without Blender, flipped-triangle detection, UV repair, islands and UV masks.
+
+First UV maps
+    :func:`planar_uv` (orthographic projection along an axis), :func:`cylindrical_uv`
+    (azimuth and height about an axis) and :func:`spherical_uv` (azimuth and polar angle about
+    an axis). By default the axis is the principal axis of inertia of the surface
+    (:func:`principal_axes`). Cylindrical and spherical maps have a proper seam: the faces that
+    cross the branch cut of the azimuth get their own UV vertices, so no triangle spans the map;
+    faces that wind around the axis (the poles of a closed surface) get a separate UV vertex
+    for their corner nearest the axis, so they do not wrap either.
+
+Repair
+    :func:`flipped_triangles` finds UV triangles of the wrong orientation (per island),
+    :func:`repair_uv` removes them by a direct sparse harmonic (Tutte) solve for the UV
+    positions of the flipped regions with everything else, island boundaries included, fixed.
+    That is the fixed point that explicit neighbour-averaging iterations converge to.
+
+Islands and masks
+    :func:`uv_islands` labels the connected pieces of the UV layout, :func:`rasterize_uv`
+    finds the UV triangle and barycentric coordinates of every pixel of a grid (the UV grid
+    convention of the package: pixel (i, j) of an n-grid samples
+    ``uv = (j / (n - 1), 1 - i / (n - 1))``, UVs outside [0, 1] wrap modulo 1), and
+    :func:`uv_mask` is its coverage.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from .geometry import cotangent_laplacian, signed_areas_2d
+from .mesh import Mesh, boundary_edges, unique_edges
+
+__all__ = [
+    "UV_METHODS",
+    "UVWarning",
+    "cylindrical_uv",
+    "flipped_triangles",
+    "make_uv",
+    "planar_uv",
+    "principal_axes",
+    "rasterize_uv",
+    "repair_uv",
+    "spherical_uv",
+    "uv_boundary_vertices",
+    "uv_islands",
+    "uv_mask",
+]
+
+
+class UVWarning(UserWarning):
+    """A recoverable oddity of a UV map (flipped triangles left after repair, ...)."""
+
+
+# ---------------------------------------------------------------------- axes
+def principal_axes(mesh: Mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centroid and principal axes of inertia of the surface (uniform area density).
+
+    Parameters
+    ----------
+    mesh : Mesh
+
+    Returns
+    -------
+    center : (3,) float64
+        Area-weighted centroid of the surface, µm.
+    axes : (3, 3) float64
+        Rows are orthonormal axes, sorted by decreasing spread (``axes[0]`` is the long
+        axis). Signs are fixed so that the largest component of each of the first two rows is
+        positive, and ``axes[2] = axes[0] x axes[1]`` (right-handed).
+    spread : (3,) float64
+        Area-weighted variance of the surface along each axis, µm².
+    """
+    v = mesh.vertices[mesh.faces]  # (m, 3, 3)
+    area = mesh.face_areas
+    total = float(area.sum())
+    if not total > 0:
+        raise ValueError("mesh has zero surface area; cannot compute principal axes")
+    centroid_f = v.mean(axis=1)
+    center = (area[:, None] * centroid_f).sum(axis=0) / total
+    d = v - center
+    s = d.sum(axis=1)
+    # exact second moment of a triangle: A/12 (sum_i d_i d_i^T + (sum_i d_i)(sum_i d_i)^T)
+    second = (np.einsum("f,fki,fkj->ij", area, d, d) + np.einsum("f,fi,fj->ij", area, s, s)) / 12
+    cov = second / total
+    w, vec = np.linalg.eigh(cov)
+    order = np.argsort(w)[::-1]
+    w, axes = w[order], vec[:, order].T.copy()
+    for k in range(2):
+        if axes[k, np.argmax(np.abs(axes[k]))] < 0:
+            axes[k] = -axes[k]
+    axes[2] = np.cross(axes[0], axes[1])
+    return center, axes, w
+
+
+_NAMED_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+
+
+def _unit_axis(axis, what: str = "axis") -> np.ndarray:
+    if isinstance(axis, str):
+        key = axis.lower().lstrip("+")
+        sign = -1.0 if key.startswith("-") else 1.0
+        key = key.lstrip("-")
+        if key not in _NAMED_AXES:
+            raise ValueError(f"{what} must be 'x', 'y', 'z' or a 3-vector, got {axis!r}")
+        return sign * np.array(_NAMED_AXES[key])
+    a = np.asarray(axis, dtype=np.float64).reshape(-1)
+    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) == 0:
+        raise ValueError(f"{what} must be a finite non-zero 3-vector, got {axis!r}")
+    return a / np.linalg.norm(a)
+
+
+def _frame(mesh: Mesh, axis, center) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(center, a, e1, e2): right-handed frame with e1 x e2 = a, a the map axis."""
+    c0, axes, _ = principal_axes(mesh)
+    center = c0 if center is None else np.asarray(center, dtype=np.float64).reshape(3)
+    if axis is None:
+        a = axes[0]
+        e1 = axes[1]
+    else:
+        a = _unit_axis(axis)
+        # the principal axis most perpendicular to a gives a stable reference direction
+        k = int(np.argmin(np.abs(axes @ a)))
+        e1 = axes[k] - (axes[k] @ a) * a
+        e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    return center, a, e1, e2
+
+
+# ---------------------------------------------------------------------- maps
+def planar_uv(mesh: Mesh, axis="z", center=None) -> Mesh:
+    """Orthographic UV map: project the surface onto the plane perpendicular to ``axis``.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    axis : {'x', 'y', 'z', '-x', ...}, (3,) array or None
+        Projection direction (the viewer looks along ``-axis``). ``None``: the principal axis
+        of least spread (the normal of a flat-ish surface).
+    center : (3,) array, optional
+        Unused for the shape of the map (it is rescaled); accepted for symmetry.
+
+    Returns
+    -------
+    Mesh
+        A new mesh with ``uv`` (n, 2) and ``uv_faces == faces`` (no seams). The layout is
+        scaled uniformly (aspect kept) to fit [0, 1]², centered along the shorter side.
+        Seen from ``+axis``, u points along ``e1`` and v along ``axis x e1``, so faces facing
+        ``+axis`` are counter-clockwise in UV.
+    """
+    if axis is None:
+        _, axes, _ = principal_axes(mesh)
+        a = axes[2]
+        e1 = axes[0]
+    else:
+        a = _unit_axis(axis)
+        ref = np.eye(3)[int(np.argmin(np.abs(a)))]
+        if abs(a @ np.array([1.0, 0, 0])) < 0.9:
+            ref = np.array([1.0, 0, 0])
+        e1 = ref - (ref @ a) * a
+        e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    p = mesh.vertices
+    uv = np.column_stack([p @ e1, p @ e2])
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    span = float(np.max(hi - lo))
+    if not span > 0:
+        raise ValueError("mesh projects to a single point along this axis")
+    uv = (uv - lo) / span + (1.0 - (hi - lo) / span) / 2
+    return mesh.replace(uv=np.clip(uv, 0.0, 1.0), uv_faces=mesh.faces.copy())
+
+
+def _wrap(x: np.ndarray) -> np.ndarray:
+    """Map differences of periodic coordinates (period 1) to [-0.5, 0.5)."""
+    return x - np.floor(x + 0.5)
+
+
+def _seamed_map(mesh: Mesh, u: np.ndarray, v: np.ndarray, radial: np.ndarray) -> Mesh:
+    """Build a UV map with a seam from per-vertex azimuth u in [0, 1) and v.
+
+    A face crossing the branch cut u = 0 ~ 1 keeps the side with more of its corners; the
+    other corners get UV vertices shifted by one period (shared among the crossing faces) and
+    clamped onto the map edge (u = 1 or u = 0), so the seam vertices lie exactly on the edges
+    of [0, 1]² and only the seam faces are distorted. Faces winding around the axis (the poles
+    of a closed surface) get a private UV vertex for their corner nearest the axis, placed at
+    the mean azimuth of the other two corners.
+    """
+    f = mesh.faces
+    n, m = mesh.n_vertices, mesh.n_faces
+    fu = u[f]  # (m, 3)
+    d01, d12, d20 = _wrap(fu[:, 1] - fu[:, 0]), _wrap(fu[:, 2] - fu[:, 1]), _wrap(fu[:, 0] - fu[:, 2])
+    wind = np.rint(d01 + d12 + d20).astype(np.int64) != 0
+    # unwrapped corner azimuths, relative to corner 0
+    uc = np.stack([fu[:, 0], fu[:, 0] + d01, fu[:, 0] + d01 + d12], axis=1)
+    is_pole = np.zeros((m, 3), bool)
+    wf = np.flatnonzero(wind)
+    if len(wf):
+        p = np.argmin(radial[f[wf]], axis=1)  # corner nearest the axis
+        a_, b_ = (p + 1) % 3, (p + 2) % 3
+        ua = fu[wf, a_]
+        ub = ua + _wrap(fu[wf, b_] - ua)
+        uc[wf, a_], uc[wf, b_], uc[wf, p] = ua, ub, 0.5 * (ua + ub)
+        is_pole[wf, p] = True
+    uc -= np.floor(uc.min(axis=1, keepdims=True))  # lowest corner in [0, 1)
+    over = (uc >= 1.0) & ~is_pole
+    n_over = over.sum(axis=1)
+    n_under = ((uc < 1.0) & ~is_pole).sum(axis=1)
+    down = n_over > n_under  # most corners beyond the cut: move the face down one period
+    uc[down] -= 1.0
+    shift = np.rint(uc - fu).astype(np.int64)  # -1, 0 or +1 for ordinary corners
+    shift[is_pole] = 0
+    uv_u = np.where(is_pole, uc, fu + shift)
+    uv_u = np.where(shift > 0, 1.0, np.where(shift < 0, 0.0, uv_u))
+    key = f + n * (shift + 1)
+    key[is_pole] = 3 * n + np.flatnonzero(is_pole.ravel())
+    uniq, inv = np.unique(key.ravel(), return_inverse=True)
+    uv = np.empty((len(uniq), 2))
+    uv[inv, 0] = uv_u.ravel()
+    uv[inv, 1] = v[f].ravel()
+    np.clip(uv, 0.0, 1.0, out=uv)
+    return mesh.replace(uv=uv, uv_faces=inv.reshape(m, 3))
+
+
+def cylindrical_uv(mesh: Mesh, axis=None, center=None) -> Mesh:
+    """Cylindrical UV map: u = azimuth about ``axis``, v = height along it.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Any triangle mesh; best for tube-like surfaces.
+    axis : {'x', 'y', 'z'}, (3,) array or None
+        Cylinder axis; ``None`` uses the long principal axis of inertia.
+    center : (3,) array, optional
+        A point on the axis (µm); default: the area-weighted centroid.
+
+    Returns
+    -------
+    Mesh
+        A new mesh (same vertices and faces) with ``uv`` (k, 2) in [0, 1]² and ``uv_faces``.
+        ``u = azimuth / 2 pi``, ``v = (h - h_min) / (h_max - h_min)``. Faces crossing the
+        seam have their own UV vertices, which lie on the map edge u = 0 or u = 1. For meshes
+        with counter-clockwise faces seen from outside, the UV triangles are counter-clockwise.
+    """
+    c, a, e1, e2 = _frame(mesh, axis, center)
+    d = mesh.vertices - c
+    x, y, h = d @ e1, d @ e2, d @ a
+    u = (np.arctan2(y, x) / (2 * np.pi)) % 1.0
+    u[u >= 1.0] = 0.0
+    hr = float(h.max() - h.min())
+    if not hr > 0:
+        raise ValueError("mesh has zero extent along the cylinder axis")
+    v = (h - h.min()) / hr
+    return _seamed_map(mesh, u, v, np.hypot(x, y))
+
+
+def spherical_uv(mesh: Mesh, axis=None, center=None) -> Mesh:
+    """Spherical (equirectangular) UV map: u = azimuth about ``axis``, v = latitude.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Any triangle mesh; best for surfaces star-shaped about ``center``.
+    axis : {'x', 'y', 'z'}, (3,) array or None
+        Polar axis; ``None`` uses the long principal axis of inertia.
+    center : (3,) array, optional
+        Center of the sphere (µm); default: the area-weighted centroid.
+
+    Returns
+    -------
+    Mesh
+        A new mesh with ``uv`` in [0, 1]²: ``u = azimuth / 2 pi`` (with the seam handled as in
+        :func:`cylindrical_uv`), ``v = 1 - polar angle / pi`` (v = 1 at the north pole, in the
+        ``+axis`` direction). The triangles around each pole get a private UV vertex for
+        their corner nearest the axis, so they neither wrap nor span the map.
+    """
+    c, a, e1, e2 = _frame(mesh, axis, center)
+    d = mesh.vertices - c
+    x, y, h = d @ e1, d @ e2, d @ a
+    r = np.hypot(x, y)
+    u = (np.arctan2(y, x) / (2 * np.pi)) % 1.0
+    u[u >= 1.0] = 0.0
+    v = 1.0 - np.arctan2(r, h) / np.pi
+    return _seamed_map(mesh, u, v, r)
+
+
+UV_METHODS = {"planar": planar_uv, "cylindrical": cylindrical_uv, "spherical": spherical_uv}
+
+
+def make_uv(mesh: Mesh, method: str = "cylindrical", **options) -> Mesh:
+    """Give a mesh a first UV map by name: ``'planar'``, ``'cylindrical'`` or ``'spherical'``."""
+    try:
+        fn = UV_METHODS[method]
+    except KeyError:
+        raise ValueError(f"UV method must be one of {sorted(UV_METHODS)}, got {method!r}") from None
+    return fn(mesh, **options)
+
+
+# ---------------------------------------------------------------------- islands, flips
+def _require_uv(mesh: Mesh) -> None:
+    if mesh.uv is None:
+        raise ValueError(f"mesh {mesh.name!r} has no UV map" if mesh.name else "mesh has no UV map")
+
+
+def uv_islands(mesh: Mesh) -> np.ndarray:
+    """(m,) island label of each face: connected components of the UV layout.
+
+    Two faces belong to the same island when they share a UV vertex. Labels are 0..k-1,
+    numbered in order of each island's first face.
+    """
+    _require_uv(mesh)
+    nuv = len(mesh.uv)
+    e = unique_edges(mesh.uv_faces)
+    g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nuv, nuv))
+    _, lab = connected_components(g, directed=False)
+    face_lab = lab[mesh.uv_faces[:, 0]]
+    _, first = np.unique(face_lab, return_index=True)
+    order = np.argsort(first)
+    relabel = np.empty(len(order), dtype=np.int64)
+    relabel[np.unique(face_lab)[order]] = np.arange(len(order))
+    return relabel[face_lab]
+
+
+def uv_boundary_vertices(mesh: Mesh) -> np.ndarray:
+    """(k,) bool: UV vertices on an island boundary (seams and boundaries of the surface)."""
+    _require_uv(mesh)
+    out = np.zeros(len(mesh.uv), bool)
+    be = boundary_edges(mesh.uv_faces)
+    out[be.ravel()] = True
+    return out
+
+
+def flipped_triangles(mesh: Mesh, per_island: bool = True) -> np.ndarray:
+    """(m,) bool: UV triangles oriented against the majority of their island (or map).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        With a UV map.
+    per_island : bool
+        Decide the majority orientation per UV island (by total signed area), so that a
+        mirrored island is not counted as flipped as a whole. ``False`` uses the whole map,
+        like :func:`tissuecarto.metrics.flipped_uv_triangles`.
+
+    Degenerate (zero-area) UV triangles count as flipped.
+    """
+    _require_uv(mesh)
+    if not per_island:
+        from .metrics import flipped_uv_triangles
+
+        return flipped_uv_triangles(mesh)
+    s = signed_areas_2d(mesh.uv, mesh.uv_faces)
+    lab = uv_islands(mesh)
+    total = np.bincount(lab, weights=s)
+    sign = np.where(total >= 0, 1.0, -1.0)[lab]
+    return s * sign <= 0
+
+
+def _dilate(faces_sel: np.ndarray, uv_faces: np.ndarray, n_uv: int, rings: int) -> np.ndarray:
+    """UV vertices within ``rings`` face-rings of the selected faces, as a bool mask."""
+    verts = np.zeros(n_uv, bool)
+    verts[uv_faces[faces_sel].ravel()] = True
+    for _ in range(rings):
+        touch = verts[uv_faces].any(axis=1)
+        verts[uv_faces[touch].ravel()] = True
+    return verts
+
+
+def repair_uv(mesh: Mesh, rings: int = 2, weights: str = "uniform", max_rounds: int = 8,
+              whole_islands: bool = False) -> Mesh:
+    """Remove flipped UV triangles by a harmonic (Tutte) solve with island boundaries fixed.
+
+    The UV positions of the vertices around flipped triangles (``rings`` face-rings around
+    each) are replaced by the solution of the discrete Laplace equation whose boundary values
+    are the surrounding, unchanged UV vertices and the island boundaries (never moved). With
+    ``weights='uniform'`` this is exactly the limit of repeated explicit smoothing
+    (each free vertex moved to the mean of its neighbours), obtained by one sparse solve. If
+    flips remain, the region is grown (doubling the rings) for up to ``max_rounds`` rounds,
+    ending with whole islands (a Tutte embedding of each island inside its fixed boundary,
+    bijective when that boundary is convex).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        With a UV map.
+    rings : int
+        Face rings around the flipped triangles that are freed in the first round.
+    weights : {'uniform', 'cotan'}
+        Laplacian weights: 'uniform' (Tutte, graph Laplacian of the UV layout) or 'cotan'
+        (cotangent weights of the 3D surface, closer to conformal, not always positive).
+    max_rounds : int
+        Rounds of region growth before giving up.
+    whole_islands : bool
+        Free the interior of every island that has a flipped triangle right away.
+
+    Returns
+    -------
+    Mesh
+        A new mesh with repaired ``uv`` (same ``uv_faces``). Emits :class:`UVWarning` if
+        flipped triangles remain (e.g. flipped triangles with all corners on a boundary).
+    """
+    _require_uv(mesh)
+    if weights not in ("uniform", "cotan"):
+        raise ValueError(f"weights must be 'uniform' or 'cotan', got {weights!r}")
+    flipped = flipped_triangles(mesh)
+    if not flipped.any():
+        return mesh.replace(uv=mesh.uv.copy())
+    n_uv = len(mesh.uv)
+    uvf = mesh.uv_faces
+    if weights == "uniform":
+        lap = -_uniform_laplacian(uvf, n_uv)
+    else:
+        cut = mesh.cut_along_seams()
+        lap = -cotangent_laplacian(cut.vertices, cut.faces)
+        lap = sp.csr_matrix(lap)
+    fixed_always = uv_boundary_vertices(mesh)
+    unused = np.ones(n_uv, bool)
+    unused[uvf.ravel()] = False
+    fixed_always |= unused
+    island = uv_islands(mesh)
+    uv = mesh.uv.copy()
+    r = int(rings)
+    for rnd in range(max_rounds + 1):
+        sel = np.flatnonzero(flipped)
+        if whole_islands or rnd == max_rounds:
+            bad_islands = np.unique(island[sel])
+            free = np.zeros(n_uv, bool)
+            free[uvf[np.isin(island, bad_islands)].ravel()] = True
+        else:
+            free = _dilate(sel, uvf, n_uv, r)
+        free &= ~fixed_always
+        if not free.any():
+            break
+        uv = _harmonic_fill(lap, uv, free)
+        flipped = flipped_triangles(mesh.replace(uv=uv))
+        if not flipped.any() or whole_islands:
+            break
+        r *= 2
+    if flipped.any():
+        warnings.warn(f"repair_uv: {int(flipped.sum())} flipped UV triangles remain "
+                      f"(corners fixed on island boundaries?)", UVWarning, stacklevel=2)
+    return mesh.replace(uv=uv)
+
+
+def _uniform_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    e = unique_edges(faces)
+    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    a = a + a.T
+    return (a - sp.diags(np.asarray(a.sum(axis=1)).ravel())).tocsr()
+
+
+def _harmonic_fill(lap: sp.csr_matrix, uv: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """Solve ``L_ff x_f = -L_fb x_b`` (L positive semi-definite) for the free vertices."""
+    from scipy.sparse.linalg import splu
+
+    fi = np.flatnonzero(free)
+    bi = np.flatnonzero(~free)
+    lff = lap[fi][:, fi].tocsc()
+    rhs = -(lap[fi][:, bi] @ uv[bi])
+    out = uv.copy()
+    try:
+        out[fi] = splu(lff).solve(rhs)
+    except RuntimeError:  # a free component touching no fixed vertex: singular
+        from scipy.sparse.linalg import lsqr
+
+        out[fi] = np.column_stack([lsqr(lff, rhs[:, k])[0] for k in range(2)])
+    return out
+
+
+# ---------------------------------------------------------------------- rasterization
+def _pixel_uv(grid: int) -> tuple[np.ndarray, np.ndarray]:
+    t = np.arange(grid) / (grid - 1)
+    return t, 1.0 - t  # u of column j, v of row i
+
+
+def rasterize_uv(mesh: Mesh, grid: int = 256, wrap: bool = True, chunk: int = 2_000_000
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Which UV triangle covers each pixel of a UV grid, and where.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        With a UV map.
+    grid : int
+        Grid size n; pixel (i, j) samples ``uv = (j / (n - 1), 1 - i / (n - 1))``.
+    wrap : bool
+        Treat UVs modulo 1: triangles reaching outside [0, 1]² also cover the pixels of their
+        integer-shifted copies.
+    chunk : int
+        Candidate pixels processed at once (bounds the memory use).
+
+    Returns
+    -------
+    face : (n, n) int64
+        Index of the covering face, -1 where no triangle covers the pixel. Where triangles
+        overlap (flipped regions) the one with the highest index wins, deterministically.
+    bary : (n, n, 3) float64
+        Barycentric coordinates of the pixel in that face (NaN outside).
+    """
+    _require_uv(mesh)
+    grid = int(grid)
+    if grid < 2:
+        raise ValueError(f"grid must be >= 2, got {grid}")
+    tri = mesh.uv[mesh.uv_faces]  # (m, 3, 2)
+    fid = np.arange(mesh.n_faces)
+    if wrap:
+        lo = np.floor(tri.min(axis=1))
+        hi = np.floor(tri.max(axis=1))
+        # copies shifted by -k for every integer cell k the triangle touches
+        nx = (hi[:, 0] - lo[:, 0] + 1).astype(np.int64)
+        ny = (hi[:, 1] - lo[:, 1] + 1).astype(np.int64)
+        cnt = nx * ny
+        if np.any(cnt > 1) or np.any(lo != 0):
+            rep = np.repeat(fid, cnt)
+            k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            sx = lo[rep, 0] + k % nx[rep]
+            sy = lo[rep, 1] + k // nx[rep]
+            tri = tri[rep] - np.stack([sx, sy], axis=1)[:, None, :]
+            fid = rep
+    s = grid - 1
+    # pixel index ranges: column j from u, row i from v (i = (1 - v) s)
+    j0 = np.clip(np.ceil(tri[:, :, 0].min(axis=1) * s - 1e-9), 0, s).astype(np.int64)
+    j1 = np.clip(np.floor(tri[:, :, 0].max(axis=1) * s + 1e-9), -1, s).astype(np.int64)
+    i0 = np.clip(np.ceil((1 - tri[:, :, 1].max(axis=1)) * s - 1e-9), 0, s).astype(np.int64)
+    i1 = np.clip(np.floor((1 - tri[:, :, 1].min(axis=1)) * s + 1e-9), -1, s).astype(np.int64)
+    w = np.maximum(j1 - j0 + 1, 0)
+    h = np.maximum(i1 - i0 + 1, 0)
+    cnt = w * h
+    face_img = np.full(grid * grid, -1, dtype=np.int64)
+    bary_img = np.full((grid * grid, 3), np.nan)
+    keep = np.flatnonzero(cnt > 0)
+    # chunks of triangles with a bounded number of candidate pixels
+    csum = np.cumsum(cnt[keep])
+    bounds = np.searchsorted(csum, np.arange(0, csum[-1] if len(csum) else 0, chunk), "left")
+    bounds = np.unique(np.concatenate([bounds, [len(keep)]]))
+    start = 0
+    for stop in bounds.tolist():
+        if stop <= start:
+            continue
+        t = keep[start:stop]
+        start = stop
+        c = cnt[t]
+        rep = np.repeat(np.arange(len(t)), c)
+        k = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
+        tt = t[rep]
+        jj = j0[tt] + k % w[tt]
+        ii = i0[tt] + k // w[tt]
+        pu = jj / s
+        pv = 1.0 - ii / s
+        a, b, cc = tri[tt, 0], tri[tt, 1], tri[tt, 2]
+        v0x, v0y = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+        v1x, v1y = cc[:, 0] - a[:, 0], cc[:, 1] - a[:, 1]
+        v2x, v2y = pu - a[:, 0], pv - a[:, 1]
+        den = v0x * v1y - v1x * v0y
+        with np.errstate(divide="ignore", invalid="ignore"):
+            l1 = (v2x * v1y - v1x * v2y) / den
+            l2 = (v0x * v2y - v2x * v0y) / den
+        l0 = 1.0 - l1 - l2
+        eps = -1e-10
+        inside = (l0 >= eps) & (l1 >= eps) & (l2 >= eps) & (den != 0)
+        pix = (ii * grid + jj)[inside]
+        face_img[pix] = fid[tt[inside]]
+        bary_img[pix] = np.stack([l0, l1, l2], axis=1)[inside]
+    return face_img.reshape(grid, grid), bary_img.reshape(grid, grid, 3)
+
+
+def uv_mask(mesh: Mesh, grid: int = 256, wrap: bool = True) -> np.ndarray:
+    """(n, n) bool: pixels of a UV grid covered by the UV layout (see :func:`rasterize_uv`)."""
+    return rasterize_uv(mesh, grid, wrap=wrap)[0] >= 0
