@@ -5,6 +5,8 @@ __version__ = "0.1.0"
 from .errors import ConfigError, MeshFormatError, TissuecartoError, VolumeFormatError
 from .io import read_mesh, write_mesh
 from .mesh import Mesh
+from .uv import (cylindrical_uv, flipped_triangles, make_uv, planar_uv, repair_uv,
+                 spherical_uv, uv_islands, uv_mask)
 
 __all__ = [
     "__version__",
@@ -15,4 +17,12 @@ __all__ = [
     "VolumeFormatError",
     "read_mesh",
     "write_mesh",
+    "cylindrical_uv",
+    "flipped_triangles",
+    "make_uv",
+    "planar_uv",
+    "repair_uv",
+    "spherical_uv",
+    "uv_islands",
+    "uv_mask",
 ]
