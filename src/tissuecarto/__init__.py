@@ -5,6 +5,8 @@ __version__ = "0.1.0"
 from .errors import ConfigError, MeshFormatError, TissuecartoError, VolumeFormatError
 from .io import read_mesh, write_mesh
 from .mesh import Mesh
+from .registration import (RegistrationError, RegistrationWarning, align_by_inertia, icp,
+                           procrustes, register)
 from .uv import (cylindrical_uv, flipped_triangles, make_uv, planar_uv, repair_uv,
                  spherical_uv, uv_islands, uv_mask)
 
@@ -25,4 +27,10 @@ __all__ = [
     "spherical_uv",
     "uv_islands",
     "uv_mask",
+    "RegistrationError",
+    "RegistrationWarning",
+    "align_by_inertia",
+    "icp",
+    "procrustes",
+    "register",
 ]
