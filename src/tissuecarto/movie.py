@@ -1,0 +1,673 @@
+"""The movie pipeline: wrap every frame from a keyframe, project every frame, write a report.
+
+``tissuecarto movie run MOVIE.toml`` (or :func:`run`) reads a movie description
+(:mod:`tissuecarto.config`), checks everything it can before any work starts (files exist,
+keyframes carry a UV map, every mesh overlaps its volume, channels exist), then
+
+1. **wraps** each frame: a copy of a keyframe's connectivity and UV map moved onto the frame's
+   surface by the frame's regime (``fixed``, ``rigid``, ``shrinkwrap``, ``moebius`` or ``auto``,
+   see :mod:`tissuecarto.propagation`). Each frame is reached from its keyframe: with
+   ``direction = "both"`` the nearer keyframe (ties to the earlier), with ``"forward"`` the
+   nearest keyframe at or before it (frames before the first keyframe: the first), with
+   ``"backward"`` the nearest at or after it. Chained regimes (rigid, shrinkwrap) start from the
+   neighbouring frame's result on the way from the keyframe, the others (fixed, moebius) from
+   the keyframe itself, which makes them independent and parallel. ``auto`` tries
+   ``fixed, rigid, shrinkwrap, moebius`` in that order and keeps the first whose fidelity
+   (p95 distance in µm, both ways) is within ``fidelity_threshold``, else the best one;
+2. **projects** each frame's volume onto its wrapped mesh (independent, parallel: local worker
+   processes or a dask.distributed cluster; each task reads its own volume lazily);
+3. writes the **movie** hyperstack, the OME-Zarr and the **report**.
+
+Resumable: every per-frame output has a sidecar JSON with a hash of everything it depends on
+(input file digests, keyframe, regime and options, for chained frames the hash of the frame it
+started from, projection parameters). A re-run skips frames whose outputs exist with the same
+hash; ``force`` redoes them. All files are written atomically (temporary file, then rename), so
+an interrupted run leaves no half-written file and keeps every frame already finished.
+
+The run folder layout (agreed with the napari plugin)
+-----------------------------------------------------
+``tissuecarto movie run MOVIE.toml`` writes into the output folder OUT:
+
+- ``OUT/run.json`` — the resolved configuration, package version, list of frames (time index,
+  mesh path, image path, voxel size), keyframes.
+- ``OUT/meshes/frame_{t:04d}.obj`` — wrapped mesh per frame: keyframe connectivity and UV map
+  (plus ``frame_{t:04d}.json``: the wrap's report and hash).
+- ``OUT/projections/frame_{t:04d}.tif`` — ImageJ hyperstack (Z=layers, C=channels, Y, X)
+  float32, plus ``frame_{t:04d}_positions.tif``, ``frame_{t:04d}_normals.tif`` and the
+  ``frame_{t:04d}.json`` sidecar (parameters, hash), as written by
+  :func:`tissuecarto.io.outputs.write_projection`.
+- ``OUT/movie.tif`` — (T, Z, C, Y, X) ImageJ hyperstack; ``OUT/movie.ome.zarr`` — the same as
+  OME-Zarr (NGFF 0.4 axes order t, c, z, y, x; z = layers).
+- ``OUT/report.json`` (per frame: t, regime, keyframe, fidelity both ways, flipped triangles,
+  distortion, timings), ``OUT/report.html`` (self-contained), ``OUT/plots/*.png``.
+- The image of each frame is read from the path in run.json (volumes are not copied).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import AUTO_ORDER, MovieConfig, load_config
+from .errors import ConfigError, TissuecartoError
+from .io import read_mesh, write_mesh
+from .io.atomic import atomic_path, atomic_write_text
+from .mesh import Mesh
+
+__all__ = [
+    "MovieOverlapWarning",
+    "MovieRun",
+    "plan_sources",
+    "preflight",
+    "project_frame",
+    "run",
+    "run_movie",
+    "wrap_frame",
+]
+
+_CHAINED = {"rigid": True, "shrinkwrap": True, "fixed": False, "moebius": False}
+
+
+class MovieOverlapWarning(UserWarning):
+    """Part of a frame's mesh lies outside its volume (those pixels will be NaN)."""
+
+
+# ------------------------------------------------------------------------------------ hashing
+def _hash(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:32]
+
+
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:32]
+
+
+def _image_identity(path: Path) -> dict:
+    st = os.stat(path)
+    return {"path": str(Path(path).resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist() if x.size <= 64 else f"<array {x.shape}>"
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    if isinstance(x, (str, int, float, bool)) or x is None:
+        return x
+    return str(x)
+
+
+# ------------------------------------------------------------------------------------ planning
+def plan_sources(times: list[int], keys: list[int], regimes: dict[int, str],
+                 direction: str = "both") -> dict[int, tuple[int, int | None]]:
+    """For every time index: (keyframe time, source time) where source is the neighbouring
+    frame a chained regime starts from (None: start from the keyframe).
+
+    Parameters
+    ----------
+    times : list of int
+        Frame time indices, increasing.
+    keys : list of int
+        Keyframe time indices (a subset of ``times``).
+    regimes : dict
+        Regime per time index.
+    direction : {'forward', 'backward', 'both'}
+        Which keyframes may reach a frame (see the module docstring).
+    """
+    keys = sorted(keys)
+    pos = {t: i for i, t in enumerate(times)}
+    out: dict[int, tuple[int, int | None]] = {}
+    for t in times:
+        if t in keys:
+            out[t] = (t, None)
+            continue
+        before = [k for k in keys if k < t]
+        after = [k for k in keys if k > t]
+        if direction == "forward":
+            k = before[-1] if before else after[0]
+        elif direction == "backward":
+            k = after[0] if after else before[-1]
+        else:
+            cands = ([before[-1]] if before else []) + ([after[0]] if after else [])
+            k = min(cands, key=lambda c: (abs(pos[c] - pos[t]), c))
+        step = 1 if k < t else -1
+        src = times[pos[t] - step]
+        out[t] = (k, src if _CHAINED.get(regimes[t], True) else None)
+    return out
+
+
+@dataclass
+class FramePlan:
+    t: int
+    mesh_path: Path
+    image_path: Path
+    keyframe: int
+    source: int | None
+    regime: str
+    voxel_size: tuple[float, float, float]
+    n_channels: int
+
+
+@dataclass
+class Preflight:
+    frames: list[FramePlan]
+    keyframes: dict[int, Mesh]
+    meshes: dict[int, Mesh]
+
+
+def preflight(cfg: MovieConfig) -> Preflight:
+    """Check everything that can be checked before work starts; raise one clear error.
+
+    Reads every mesh and keyframe, opens every volume lazily (shape, voxel size, channels), and
+    checks that keyframes carry a UV map, that each mesh overlaps its volume (its bounding box
+    in µm against the volume's extent) and that the requested channels exist.
+    """
+    from .io.volumes import read_volume
+
+    meshes: dict[int, Mesh] = {}
+    for t, p in zip(cfg.times, cfg.meshes):
+        if not p.exists():
+            raise ConfigError(f"frames mesh of t={t}: no such file: {p}")
+        meshes[t] = read_mesh(p)
+    keyframes: dict[int, Mesh] = {}
+    for k in cfg.keyframes:
+        if not k.mesh.exists():
+            raise ConfigError(f"keyframes mesh of t={k.t}: no such file: {k.mesh}")
+        km = read_mesh(k.mesh)
+        if not km.has_uv:
+            raise ConfigError(f"keyframes mesh of t={k.t}: {k.mesh} has no UV map (vt)")
+        keyframes[k.t] = km
+    regimes = {t: cfg.regime_of(t) for t in cfg.times}
+    plan = plan_sources(cfg.times, list(keyframes), regimes, cfg.direction)
+    frames = []
+    for t, mp, ip in zip(cfg.times, cfg.meshes, cfg.images):
+        vol = read_volume(ip, axes=cfg.axes, voxel_size=cfg.voxel_size)
+        lo = np.asarray(vol.origin)
+        hi = lo + vol.extent
+        for what, m in (("mesh", meshes[t]),) + ((("keyframe", keyframes[t]),)
+                                                   if t in keyframes else ()):
+            inside = np.all((m.vertices >= lo) & (m.vertices <= hi), axis=1)
+            if inside.mean() < 0.5:
+                bb = np.round(np.stack([m.vertices.min(0), m.vertices.max(0)]), 1).tolist()
+                raise ConfigError(
+                    f"frame t={t}: the {what} {mp if what == 'mesh' else ''} (bounding box "
+                    f"{bb[0]}..{bb[1]} µm) does not overlap the volume {ip} (extent "
+                    f"{np.round(lo, 1).tolist()}..{np.round(hi, 1).tolist()} µm, z y x); "
+                    f"check voxel_size and axis order")
+            if not inside.all():
+                warnings.warn(f"frame t={t}: {100 * (1 - inside.mean()):.1f}% of the {what} "
+                              f"vertices lie outside the volume {ip}", MovieOverlapWarning,
+                              stacklevel=2)
+        bad = [c for c in cfg.channels if c >= vol.n_channels]
+        if bad:
+            raise ConfigError(f"projection.channels: channel {bad[0]} does not exist in {ip} "
+                              f"({vol.n_channels} channel(s))")
+        k, src = plan[t]
+        frames.append(FramePlan(t, mp, ip, k, src, regimes[t], tuple(vol.voxel_size),
+                                vol.n_channels))
+    return Preflight(frames, keyframes, meshes)
+
+
+# ------------------------------------------------------------------------------------ wrapping
+def _fidelity_score(fid: dict) -> float:
+    return max(fid["target_to_wrapped"]["p95"], fid["wrapped_to_target"]["p95"])
+
+
+def _step_options(step: Callable, regime: str, options: dict) -> dict:
+    """The keyword options of a regime's step. A movie needs the keyframe's connectivity in
+    every frame, so a step's adaptive refinement (``max_edge``) is off unless asked for."""
+    import inspect
+
+    opts = dict(options.get(regime, {}))
+    try:
+        sig = inspect.signature(step).parameters
+    except (TypeError, ValueError):  # pragma: no cover
+        sig = {}
+    if "max_edge" in sig and "max_edge" not in opts:
+        opts["max_edge"] = float("inf")
+    return opts
+
+
+def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
+               options: dict | None = None, threshold: float = 1.0) -> tuple[Mesh, dict]:
+    """Wrap one frame: run the regime's step and measure the result.
+
+    Parameters
+    ----------
+    source : Mesh
+        Where a chained regime starts (the neighbouring frame's result, or the keyframe).
+    target : Mesh
+        The frame's surface.
+    keyframe : Mesh
+        The keyframe (UV map); unchained regimes start from it.
+    regime : {'fixed', 'rigid', 'shrinkwrap', 'moebius', 'auto'}
+    options : dict
+        Regime name -> keyword options of its step.
+    threshold : float
+        µm; ``auto`` accepts the first regime whose p95 distance both ways is within it.
+
+    Returns
+    -------
+    mesh : Mesh
+        The wrapped mesh (keyframe connectivity and UV map).
+    report : dict
+        ``regime`` (the one used), ``tried`` (auto: each regime's score), ``fidelity``
+        (both ways, µm), ``flipped_uv``, ``distortion`` (log2 area ratio to the keyframe:
+        median and p95 of its absolute value), ``seconds``, ``step`` (the step's own report).
+    """
+    from .metrics import area_distortion, fidelity, flipped_uv_triangles
+    from .propagation import _resolve
+
+    options = options or {}
+    candidates = list(AUTO_ORDER) if regime == "auto" else [regime]
+    best = None
+    tried = {}
+    t0 = time.perf_counter()
+    for r in candidates:
+        step, _ = _resolve(r)
+        src = source if _CHAINED[r] else keyframe
+        t1 = time.perf_counter()
+        wrapped, extra = step(src, target, keyframe=keyframe, **_step_options(step, r, options))
+        fid = fidelity(wrapped, target).as_dict()
+        score = _fidelity_score(fid)
+        tried[r] = {"score": score, "seconds": time.perf_counter() - t1}
+        if best is None or score < best[2]:
+            best = (r, wrapped, score, fid, extra)
+        if score <= threshold:
+            break
+    r, wrapped, score, fid, extra = best  # type: ignore[misc]
+    wrapped = wrapped.replace(uv=keyframe.uv, uv_faces=keyframe.uv_faces) \
+        if wrapped.uv is None else wrapped
+    distortion = None  # a step that refined the mesh has no face-to-face reference
+    if wrapped.faces.shape == keyframe.faces.shape and np.array_equal(wrapped.faces,
+                                                                       keyframe.faces):
+        dist = np.abs(area_distortion(wrapped, keyframe))
+        dist = dist[np.isfinite(dist)]
+        if dist.size:
+            distortion = {"median": float(np.median(dist)),
+                          "p95": float(np.percentile(dist, 95))}
+    report = {"regime": r, "fidelity": fid, "score": score,
+              "flipped_uv": int(np.count_nonzero(flipped_uv_triangles(wrapped))),
+              "distortion": distortion, "n_vertices": int(wrapped.n_vertices),
+              "seconds": time.perf_counter() - t0, "step": _jsonable(extra)}
+    if regime == "auto":
+        report["tried"] = tried
+    return wrapped, report
+
+
+def _wrap_task(source: Mesh, target: Mesh, keyframe: Mesh, regime: str, options: dict,
+               threshold: float) -> tuple[Mesh, dict]:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return wrap_frame(source, target, keyframe, regime, options, threshold)
+
+
+# ------------------------------------------------------------------------------------ projecting
+def project_frame(mesh: Mesh, image_path: str, voxel_size, axes: str | None, params: dict,
+                  limits: list | None) -> tuple[Any, float]:
+    """Read one frame's volume (lazily) and project it onto the wrapped mesh.
+
+    Returns the :class:`tissuecarto.projection.Projection` and the seconds it took. Runs in a
+    worker; writes nothing.
+    """
+    from .io.volumes import normalize_quantiles, read_volume
+    from .projection import project
+
+    t0 = time.perf_counter()
+    vol = read_volume(image_path, axes=axes, voxel_size=voxel_size)
+    if params["channels"]:
+        vol = vol.replace(data=vol.data[list(params["channels"])])
+    if params["normalize"] == "quantiles":
+        lim = None if limits is None else np.asarray(limits, dtype=np.float64)
+        vol, _ = normalize_quantiles(vol, tuple(params["quantiles"]), limits=lim)
+    else:
+        vol = vol.replace(data=np.asarray(vol.data, dtype=np.float32))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        proj = project(mesh, vol, offsets=params["offsets"], grid=params["grid"],
+                       order=params["order"])
+    return proj, time.perf_counter() - t0
+
+
+def _projection_files(out: Path, t: int) -> dict[str, Path]:
+    """The agreed per-frame projection files of the run folder."""
+    d = Path(out) / "projections"
+    return {"projection": d / f"frame_{t:04d}.tif", "positions": d / f"frame_{t:04d}_positions.tif",
+            "normals": d / f"frame_{t:04d}_normals.tif", "json": d / f"frame_{t:04d}.json"}
+
+
+def _write_projection(proj, out: Path, t: int, extra: dict) -> None:
+    """Write frame ``t``'s projection with :func:`tissuecarto.io.outputs.write_projection`
+    (``extra`` holds the frame's hash) and give the files the run folder's names. The sidecar
+    JSON is moved into place last: it marks the frame as done."""
+    from .io.outputs import write_projection
+
+    want = _projection_files(out, t)
+    got = write_projection(proj, want["projection"].with_suffix(""), extra=extra)
+    for key in ("projection", "positions", "normals"):
+        if Path(got[key]) != want[key]:
+            os.replace(got[key], want[key])
+    meta = _read_json(Path(got["json"])) or {}
+    if "files" in meta:
+        meta["files"] = {k: want[k].name for k in ("projection", "positions", "normals")}
+    atomic_write_text(want["json"], json.dumps(meta, indent=2) + "\n")
+    if Path(got["json"]) != want["json"]:
+        Path(got["json"]).unlink(missing_ok=True)
+
+
+def _read_projection_stack(path: Path) -> np.ndarray:
+    """(Z, C, Y, X) float32 from a frame's ImageJ hyperstack."""
+    import tifffile
+
+    arr = tifffile.imread(path)
+    with tifffile.TiffFile(path) as tf:
+        axes = tf.series[0].axes.upper()
+    want = "ZCYX"
+    for a in want:
+        if a not in axes:
+            arr = arr[None]
+            axes = a + axes
+    return np.ascontiguousarray(np.transpose(arr, [axes.index(a) for a in want]),
+                                dtype=np.float32)
+
+
+# ------------------------------------------------------------------------------------ the run
+@dataclass
+class MovieRun:
+    """What a run did.
+
+    Attributes
+    ----------
+    output : Path
+    frames : list of dict
+        The per-frame report entries (as in report.json).
+    wrapped : dict
+        Time index -> wrapped Mesh.
+    done, skipped : dict
+        Stage ('wrap', 'project') -> list of time indices computed / reused.
+    seconds : float
+    """
+
+    output: Path
+    frames: list[dict]
+    wrapped: dict[int, Mesh]
+    done: dict[str, list[int]] = field(default_factory=dict)
+    skipped: dict[str, list[int]] = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
+              scheduler: Any = None, progress: bool = True, report: bool = True,
+              log: Callable[[str], None] | None = None) -> MovieRun:
+    """Run the movie pipeline for a validated configuration; see the module docstring.
+
+    Parameters
+    ----------
+    cfg : MovieConfig
+    force : bool
+        Redo every frame even when its outputs are up to date.
+    workers : int, optional
+        Local worker processes (default: ``cfg.workers``); 1 runs serially.
+    scheduler : str or distributed.Client, optional
+        Run the independent work on dask.distributed (default: ``cfg.scheduler``).
+    progress : bool
+        Show progress bars.
+    report : bool
+        Write report.json / report.html / plots.
+    log : callable, optional
+        Where to print stage messages (default: nothing when ``progress`` is False).
+    """
+    from tqdm.auto import tqdm
+
+    from . import __version__
+    from .parallel import make_executor
+
+    t_start = time.perf_counter()
+    say = log or ((lambda s: print(s, file=sys.stderr)) if progress else (lambda s: None))
+    pre = preflight(cfg)
+    out = Path(cfg.output)
+    (out / "meshes").mkdir(parents=True, exist_ok=True)
+    (out / "projections").mkdir(parents=True, exist_ok=True)
+    frames = {f.t: f for f in pre.frames}
+    workers = cfg.workers if workers is None else workers
+    scheduler = cfg.scheduler if scheduler is None else scheduler
+    run_info = {
+        "version": __version__, "config": cfg.to_dict(),
+        "frames": [{"t": f.t, "mesh": str(f.mesh_path), "image": str(f.image_path),
+                    "voxel_size": list(f.voxel_size), "keyframe": f.keyframe,
+                    "source": f.source, "regime": f.regime} for f in pre.frames],
+        "keyframes": [{"t": k.t, "mesh": str(k.mesh)} for k in cfg.keyframes],
+    }
+    atomic_write_text(out / "run.json", json.dumps(run_info, indent=1))
+
+    digests = {t: _file_digest(frames[t].mesh_path) for t in frames}
+    key_digest = {k.t: _file_digest(k.mesh) for k in cfg.keyframes}
+    done: dict[str, list[int]] = {"wrap": [], "project": []}
+    skipped: dict[str, list[int]] = {"wrap": [], "project": []}
+    wrapped: dict[int, Mesh] = {}
+    wrap_reports: dict[int, dict] = {}
+    wrap_hash: dict[int, str] = {}
+
+    def whash(t: int) -> str:
+        if t not in wrap_hash:
+            f = frames[t]
+            src = None
+            if f.source is not None and f.t != f.keyframe:
+                src = whash(f.source)
+            wrap_hash[t] = _hash({
+                "mesh": digests[t], "keyframe": key_digest[f.keyframe], "key_t": f.keyframe,
+                "regime": "keyframe" if t == f.keyframe else f.regime, "source": src,
+                "options": cfg.options if f.regime == "auto" else cfg.options.get(f.regime, {}),
+                "threshold": cfg.fidelity_threshold if f.regime == "auto" else None})
+        return wrap_hash[t]
+
+    def paths(t: int) -> tuple[Path, Path]:
+        return out / "meshes" / f"frame_{t:04d}.obj", out / "meshes" / f"frame_{t:04d}.json"
+
+    def up_to_date(t: int) -> bool:
+        obj, side = paths(t)
+        meta = _read_json(side)
+        return (not force and meta is not None and meta.get("hash") == whash(t)
+                and obj.exists())
+
+    def save_wrap(t: int, mesh: Mesh, rep: dict) -> None:
+        obj, side = paths(t)
+        write_mesh(mesh.replace(name=f"frame_{t:04d}"), obj)
+        rep = dict(rep, t=t, keyframe=frames[t].keyframe, source=frames[t].source)
+        atomic_write_text(side, json.dumps({"t": t, "hash": whash(t),
+                                            "report": _jsonable(rep)}, indent=1))
+        wrapped[t], wrap_reports[t] = mesh, rep
+
+    def load_wrap(t: int) -> None:
+        obj, side = paths(t)
+        wrapped[t] = read_mesh(obj)
+        wrap_reports[t] = _read_json(side)["report"]
+
+    executor = make_executor(workers, scheduler)
+    try:
+        # ---- stage 1: wrapping
+        todo = []
+        for t in cfg.times:
+            if up_to_date(t):
+                load_wrap(t)
+                skipped["wrap"].append(t)
+            else:
+                todo.append(t)
+        bar = tqdm(total=len(todo), desc="wrap", unit="frame", disable=not progress)
+        # keyframes themselves
+        for t in [t for t in todo if t == frames[t].keyframe]:
+            from .metrics import fidelity
+
+            fid = fidelity(pre.keyframes[t], pre.meshes[t]).as_dict()
+            save_wrap(t, pre.keyframes[t], {"regime": "keyframe", "fidelity": fid,
+                                            "score": _fidelity_score(fid), "flipped_uv": 0,
+                                            "distortion": {"median": 0.0, "p95": 0.0},
+                                            "seconds": 0.0})
+            done["wrap"].append(t)
+            bar.update()
+        # independent frames (start from the keyframe) in parallel
+        indep = [t for t in todo if t not in wrapped and frames[t].source is None]
+        tasks = [(pre.keyframes[frames[t].keyframe], pre.meshes[t],
+                  pre.keyframes[frames[t].keyframe], frames[t].regime, cfg.options,
+                  cfg.fidelity_threshold) for t in indep]
+        for i, (mesh, rep) in executor.run(_wrap_task, tasks):
+            save_wrap(indep[i], mesh, rep)
+            done["wrap"].append(indep[i])
+            bar.update()
+        # chained frames, walking away from the keyframe
+        pos = {t: i for i, t in enumerate(cfg.times)}
+        chained = sorted([t for t in todo if t not in wrapped],
+                         key=lambda t: abs(pos[t] - pos[frames[t].keyframe]))
+        for t in chained:
+            f = frames[t]
+            if f.source not in wrapped:  # pragma: no cover - plan guarantees order
+                raise TissuecartoError(f"frame t={t}: its source frame {f.source} is missing")
+            mesh, rep = _wrap_task(wrapped[f.source], pre.meshes[t], pre.keyframes[f.keyframe],
+                                   f.regime, cfg.options, cfg.fidelity_threshold)
+            save_wrap(t, mesh, rep)
+            done["wrap"].append(t)
+            bar.update()
+        bar.close()
+
+        # ---- stage 2: projections
+        params = cfg.projection_params()
+        limits = None
+        if cfg.normalize == "quantiles":
+            from .io.volumes import normalize_quantiles, read_volume
+
+            k0 = cfg.keyframes[0].t
+            v0 = read_volume(frames[k0].image_path, axes=cfg.axes, voxel_size=cfg.voxel_size)
+            if cfg.channels:
+                v0 = v0.replace(data=v0.data[list(cfg.channels)])
+            _, lim = normalize_quantiles(v0, cfg.quantiles)
+            limits = np.asarray(lim).tolist()
+        phash = {t: _hash({"wrap": whash(t), "image": _image_identity(frames[t].image_path),
+                           "voxel_size": cfg.voxel_size, "axes": cfg.axes, "params": params,
+                           "limits": limits}) for t in cfg.times}
+
+        ptodo, proj_seconds = [], {}
+        for t in cfg.times:
+            files = _projection_files(out, t)
+            extra = (_read_json(files["json"]) or {}).get("extra") or {}
+            if (not force and extra.get("tissuecarto_hash") == phash[t]
+                    and all(files[k].exists() for k in ("projection", "positions", "normals"))):
+                skipped["project"].append(t)
+                proj_seconds[t] = extra.get("seconds")
+            else:
+                ptodo.append(t)
+        tasks = [(wrapped[t], str(frames[t].image_path), cfg.voxel_size, cfg.axes, params,
+                  limits) for t in ptodo]
+        bar = tqdm(total=len(ptodo), desc="project", unit="frame", disable=not progress)
+        for i, (proj, secs) in executor.run(project_frame, tasks):
+            t = ptodo[i]
+            _write_projection(proj, out, t, {"tissuecarto_hash": phash[t], "t": t,
+                                             "seconds": secs})
+            proj_seconds[t] = secs
+            done["project"].append(t)
+            bar.update()
+        bar.close()
+    finally:
+        executor.close()
+
+    # ---- stage 3: movie hyperstack and OME-Zarr
+    movie_hash = _hash([phash[t] for t in cfg.times])
+    movie_meta = _read_json(out / "movie.json")
+    if force or movie_meta is None or movie_meta.get("hash") != movie_hash or not (
+            out / "movie.tif").exists() or not (out / "movie.ome.zarr").exists():
+        say("writing movie.tif and movie.ome.zarr")
+        stack = np.stack([_read_projection_stack(_projection_files(out, t)["projection"])
+                          for t in cfg.times])  # (T, Z, C, Y, X)
+        write_movie_tiff(stack, out / "movie.tif", cfg.offsets)
+        write_ome_zarr(stack, out / "movie.ome.zarr", cfg.offsets)
+        atomic_write_text(out / "movie.json", json.dumps({"hash": movie_hash,
+                                                          "shape": list(stack.shape)}))
+
+    entries = []
+    for t in cfg.times:
+        rep = dict(wrap_reports[t])
+        rep["t"] = t
+        rep["timings"] = {"wrap": rep.pop("seconds", None), "project": proj_seconds.get(t)}
+        entries.append(rep)
+    res = MovieRun(out, entries, wrapped, done, skipped, time.perf_counter() - t_start)
+    if report:
+        from .report import write_report
+
+        write_report(res, cfg)
+    return res
+
+
+def write_movie_tiff(stack: np.ndarray, path: Path, offsets=None) -> Path:
+    """Write a (T, Z, C, Y, X) float32 stack as an ImageJ hyperstack (opens as a movie)."""
+    import tifffile
+
+    md = {"axes": "TZCYX", "unit": "pixel"}
+    if offsets is not None and len(offsets) > 1:
+        md["spacing"] = float(np.diff(offsets).mean())
+    with atomic_path(path) as tmp:
+        tifffile.imwrite(tmp, np.ascontiguousarray(stack, dtype=np.float32), imagej=True,
+                         metadata=md)
+    return Path(path)
+
+
+def write_ome_zarr(stack: np.ndarray, path: Path, offsets=None) -> Path:
+    """Write a (T, Z, C, Y, X) stack as OME-Zarr (NGFF 0.4, stored t, c, z, y, x), atomically:
+    the folder is written beside the target and renamed over it."""
+    import zarr
+
+    path = Path(path)
+    tmp = path.parent / f".{path.name}.part{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    data = np.ascontiguousarray(np.transpose(stack, (0, 2, 1, 3, 4)), dtype=np.float32)
+    zs = float(np.diff(offsets).mean()) if offsets is not None and len(offsets) > 1 else 1.0
+    root = zarr.open_group(str(tmp), mode="w", zarr_format=2)
+    z, y, x = data.shape[2:]
+    arr = root.create_array("0", shape=data.shape, dtype="float32",
+                            chunks=(1, 1, z, min(y, 512), min(x, 512)))
+    arr[...] = data
+    root.attrs["multiscales"] = [{
+        "version": "0.4", "name": path.stem,
+        "axes": [{"name": "t", "type": "time"}, {"name": "c", "type": "channel"},
+                 {"name": "z", "type": "space", "unit": "micrometer"},
+                 {"name": "y", "type": "space"}, {"name": "x", "type": "space"}],
+        "datasets": [{"path": "0", "coordinateTransformations": [
+            {"type": "scale", "scale": [1.0, 1.0, zs, 1.0, 1.0]}]}],
+    }]
+    old = None
+    if path.exists():
+        old = path.parent / f".{path.name}.old{os.getpid()}"
+        os.replace(path, old)
+    os.replace(tmp, path)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return path
+
+
+def run(toml_path: str | os.PathLike, **kwargs) -> MovieRun:
+    """Load a movie TOML and run it: ``run_movie(load_config(toml_path), **kwargs)``."""
+    return run_movie(load_config(toml_path), **kwargs)
