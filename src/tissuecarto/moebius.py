@@ -1,0 +1,405 @@
+"""Wrapping through a shared reference domain, for deformations too large for shrink-wrapping.
+
+Both meshes are mapped to the domain their topology calls for (sphere for closed genus 0, disk
+for one boundary loop, annulus/periodic strip for two), normalized there (Möbius centering on
+sphere and disk), aligned by a rotation that best matches an intrinsic signal (by default the
+log area distortion of each map, i.e. the conformal factor), and every source vertex is then
+located in the target's map (AABB tree, barycentric lookup) and placed at the corresponding point
+of the target surface. Optionally :func:`tissuecarto.wrapping.fit_surface` follows to make the
+result cover the target exactly.
+
+``moebius_step`` plugs this into :func:`tissuecarto.propagate` (``method="moebius"``).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import igl
+import numpy as np
+
+from .geometry import SurfaceLocator, face_areas, interpolate_barycentric
+from .mesh import Mesh
+from .metrics import fidelity
+from .parametrize import (
+    AnnulusMap,
+    DiskMap,
+    SphereMap,
+    map_to_annulus,
+    map_to_disk,
+    map_to_sphere,
+)
+from .rotation import align_circular, align_sphere
+
+__all__ = [
+    "alignment_signal",
+    "moebius_step",
+    "wrap_moebius",
+    "wrap_via_cylinder",
+    "wrap_via_disk",
+    "wrap_via_sphere",
+]
+
+
+def _vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    a = face_areas(vertices, faces) / 3.0
+    out = np.zeros(len(vertices))
+    for k in range(3):
+        np.add.at(out, faces[:, k], a)
+    return out
+
+
+def alignment_signal(mesh: Mesh, domain_points: np.ndarray, kind: str = "area") -> np.ndarray:
+    """A per-vertex signal for rotational alignment in the reference domain.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface (µm).
+    domain_points : (n, 2) or (n, 3) float64
+        Its map (disk, strip or sphere), one point per vertex.
+    kind : {'area', 'curvature'}
+        'area': log of the vertex area in the domain over the vertex area on the surface, each
+        normalized by its total (the log conformal factor for a conformal map; dimensionless).
+        'curvature': signed mean curvature (1/µm, positive for convex parts of an outward
+        oriented surface), times the square root of the surface area (dimensionless).
+
+    Returns
+    -------
+    (n,) float64
+    """
+    f = mesh.faces
+    if kind == "area":
+        a_dom = _vertex_areas(np.asarray(domain_points, dtype=np.float64), f)
+        a_mesh = _vertex_areas(mesh.vertices, f)
+        a_dom = np.maximum(a_dom / a_dom.sum(), 1e-300)
+        a_mesh = np.maximum(a_mesh / a_mesh.sum(), 1e-300)
+        return np.log(a_dom / a_mesh)
+    if kind == "curvature":
+        from .geometry import cotangent_laplacian, mass_matrix
+
+        lap = cotangent_laplacian(mesh.vertices, f)
+        mass = mass_matrix(mesh.vertices, f).diagonal()
+        hn = -(lap @ mesh.vertices) / np.maximum(mass, 1e-300)[:, None] / 2.0
+        h = np.einsum("ij,ij->i", hn, mesh.vertex_normals)
+        return h * np.sqrt(mesh.area)
+    raise ValueError(f"alignment signal must be 'area' or 'curvature', got {kind!r}")
+
+
+def _fit(wrapped: Mesh, target: Mesh, locator: SurfaceLocator, options: dict | None):
+    from .wrapping import fit_surface
+
+    opts = dict(options or {})
+    return fit_surface(wrapped, target, locator=locator, **opts)
+
+
+def _finish(source: Mesh, target: Mesh, positions: np.ndarray, report: dict, fit: bool,
+            fit_options: dict | None, t0: float, locator: SurfaceLocator | None = None,
+            measure: bool = True) -> tuple[Mesh, dict]:
+    from .wrapping import flipped_faces
+
+    wrapped = source.with_vertices(positions)
+    loc = locator or SurfaceLocator(target.vertices, target.faces)
+    report["seconds_unfitted"] = time.perf_counter() - t0
+    if measure and fit:
+        report["fidelity_unfitted"] = fidelity(wrapped, target, loc).as_dict()
+    if fit:
+        wrapped = _fit(wrapped, target, loc, fit_options)
+    report["fitted"] = bool(fit)
+    report["seconds"] = time.perf_counter() - t0
+    if measure:
+        report["fidelity"] = fidelity(wrapped, target, loc).as_dict()
+        report["flipped_faces"] = int(np.count_nonzero(flipped_faces(wrapped, target, loc)))
+    return wrapped, report
+
+
+def _lookup_3d(domain_vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
+               values: np.ndarray) -> np.ndarray:
+    """Locate ``points`` in a mesh embedded in the domain and interpolate ``values`` there."""
+    dv = np.asarray(domain_vertices, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    if dv.shape[1] == 2:
+        dv = np.column_stack([dv, np.zeros(len(dv))])
+        pts = np.column_stack([pts, np.zeros(len(pts))])
+    _, face, _, bary = SurfaceLocator(dv, faces).query(pts)
+    bary = np.clip(bary, 0.0, None)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return interpolate_barycentric(values, faces, face, bary)
+
+
+# ----------------------------------------------------------------------------------------------
+# sphere
+# ----------------------------------------------------------------------------------------------
+
+def wrap_via_sphere(source: Mesh, target: Mesh, *, signal: str = "area", l_max: int = 12,
+                    allow_reflection: bool = False, fit: bool = False,
+                    fit_options: dict | None = None, source_map: SphereMap | None = None,
+                    target_map: SphereMap | None = None, measure: bool = True
+                    ) -> tuple[Mesh, dict]:
+    """Wrap a closed genus-0 source mesh onto a closed genus-0 target through the sphere.
+
+    Both meshes are mapped conformally onto the unit sphere and Möbius-centred
+    (:func:`tissuecarto.parametrize.map_to_sphere`); the rotation that best maps the source's
+    alignment signal onto the target's is found by spherical-harmonic correlation
+    (:func:`tissuecarto.rotation.align_sphere`); each rotated source vertex is located on the
+    target's spherical map and placed at the matching point of the target surface.
+
+    Parameters
+    ----------
+    source : Mesh
+        Closed genus-0 mesh, typically the keyframe with the UV map (µm).
+    target : Mesh
+        Closed genus-0 mesh of the frame to wrap onto (any connectivity).
+    signal : {'area', 'curvature'}
+        Alignment signal (:func:`alignment_signal`).
+    l_max : int
+        Spherical-harmonic band limit of the alignment.
+    allow_reflection : bool
+        Allow orientation-reversing alignments (a mirrored surface).
+    fit : bool
+        Follow with :func:`tissuecarto.wrapping.fit_surface` so that the result covers the
+        target (``fit_options`` are passed on).
+    source_map, target_map : SphereMap, optional
+        Precomputed spherical maps (e.g. the keyframe's, reused for every frame).
+    measure : bool
+        Add fidelity (both ways, µm) and flipped-face counts to the report.
+
+    Returns
+    -------
+    wrapped : Mesh
+        The source's connectivity and UV map with vertices on the target surface.
+    report : dict
+        ``overlap`` (aligned-signal correlation in [0, 1]), ``rotation`` (3x3 list),
+        ``sphere_flipped`` (source, target), timings in seconds, and with ``measure``
+        ``fidelity`` and ``flipped_faces``.
+    """
+    t0 = time.perf_counter()
+    sm = source_map or map_to_sphere(source)
+    tm = target_map or map_to_sphere(target)
+    t_map = time.perf_counter() - t0
+    fs = alignment_signal(source, sm.points, signal)
+    ft = alignment_signal(target, tm.points, signal)
+    ws = _vertex_areas(sm.points, source.faces)
+    wt = _vertex_areas(tm.points, target.faces)
+    rot = align_sphere(sm.points, fs, ws, tm.points, ft, wt, l_max=l_max,
+                       allow_reflection=allow_reflection)
+    t_align = time.perf_counter() - t0 - t_map
+    moved = sm.points @ rot.matrix.T
+    positions = _lookup_3d(tm.points, target.faces, moved, target.vertices)
+    report = {"domain": "sphere", "overlap": rot.overlap, "reflected": rot.reflected,
+              "rotation": rot.matrix.tolist(),
+              "sphere_flipped": [sm.n_flipped, tm.n_flipped],
+              "sphere_coverage": [sm.coverage, tm.coverage],
+              "seconds_maps": t_map, "seconds_alignment": t_align}
+    return _finish(source, target, positions, report, fit, fit_options, t0, measure=measure)
+
+
+# ----------------------------------------------------------------------------------------------
+# disk
+# ----------------------------------------------------------------------------------------------
+
+def _polar_samples(domain: np.ndarray, faces: np.ndarray, values: np.ndarray, n_r: int,
+                   n_theta: int, r_max: float = 0.97):
+    r = r_max * (np.arange(n_r) + 0.5) / n_r
+    th = 2 * np.pi * np.arange(n_theta) / n_theta
+    pts = np.column_stack([(r[:, None] * np.cos(th)).ravel(), (r[:, None] * np.sin(th)).ravel()])
+    return r, _lookup_3d(domain, faces, pts, values).reshape(n_r, n_theta)
+
+
+def _smooth_signal(mesh: Mesh, values: np.ndarray, rounds: int = 2) -> np.ndarray:
+    adj = mesh.adjacency()
+    deg = np.maximum(np.asarray(adj.sum(axis=1)).ravel(), 1)
+    out = values
+    for _ in range(rounds):
+        out = 0.5 * out + 0.5 * (adj @ out) / deg
+    return out
+
+
+def wrap_via_disk(source: Mesh, target: Mesh, *, method: str = "harmonic", center: bool = True,
+                  signal: str = "area", n_r: int = 64, n_theta: int = 256,
+                  allow_reflection: bool = False, fit: bool = False,
+                  fit_options: dict | None = None, source_map: DiskMap | None = None,
+                  target_map: DiskMap | None = None, measure: bool = True
+                  ) -> tuple[Mesh, dict]:
+    """Wrap a disk-topology source mesh onto a disk-topology target through the unit disk.
+
+    Both meshes are mapped into the unit disk (:func:`tissuecarto.parametrize.map_to_disk`,
+    boundary onto the circle), Möbius-centred by area (``center``), and aligned by the rotation
+    angle maximizing the circular cross-correlation of the alignment signal sampled on a polar
+    grid (:func:`tissuecarto.rotation.align_circular`).
+
+    Parameters
+    ----------
+    source, target : Mesh
+        Disk-topology meshes (µm).
+    method : {'harmonic', 'tutte'}
+        Disk map (see :func:`map_to_disk`).
+    center : bool
+        Möbius centering of both maps by the surfaces' area.
+    signal : {'area', 'curvature'}
+    n_r, n_theta : int
+        Polar grid of the alignment.
+    allow_reflection, fit, fit_options, source_map, target_map, measure
+        As in :func:`wrap_via_sphere`.
+
+    Returns
+    -------
+    wrapped : Mesh
+    report : dict
+        ``overlap``, ``angle`` (radians), timings, fidelity.
+    """
+    t0 = time.perf_counter()
+    sm = source_map or map_to_disk(source, method=method, center=center)
+    tm = target_map or map_to_disk(target, method=method, center=center)
+    fs = _smooth_signal(source, alignment_signal(source, sm.uv, signal))
+    ft = _smooth_signal(target, alignment_signal(target, tm.uv, signal))
+    r, ps = _polar_samples(sm.uv, source.faces, fs, n_r, n_theta)
+    _, pt = _polar_samples(tm.uv, target.faces, ft, n_r, n_theta)
+    rot = align_circular(ps, pt, radial_weights=r, allow_reflection=allow_reflection)
+    moved = sm.uv @ rot.matrix.T
+    positions = _lookup_3d(tm.uv, target.faces, moved, target.vertices)
+    report = {"domain": "disk", "overlap": rot.overlap, "angle": rot.angle,
+              "reflected": rot.reflected, "disk_flipped": [sm.n_flipped, tm.n_flipped]}
+    return _finish(source, target, positions, report, fit, fit_options, t0, measure=measure)
+
+
+# ----------------------------------------------------------------------------------------------
+# cylinder
+# ----------------------------------------------------------------------------------------------
+
+def _strip_lookup(tm: AnnulusMap, points: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Locate (s, theta) points in the target's periodic strip (the cut mesh tiled three times
+    along theta, so points near the cut are always inside a triangle)."""
+    sc = tm.cut_strip
+    nc = len(sc)
+    tiled = np.concatenate([sc + [0.0, -2 * np.pi], sc, sc + [0.0, 2 * np.pi]])
+    faces = np.concatenate([tm.cut_mesh_faces + k * nc for k in range(3)])
+    vals = np.concatenate([values[tm.cut_index]] * 3)
+    lo = sc[:, 1].min()
+    p = np.column_stack([points[:, 0], lo + np.mod(points[:, 1] - lo, 2 * np.pi)])
+    # s spans [0, 1], theta 2π: use the strip's conformal proportions for the closest points
+    scale = 2 * np.pi * tm.modulus if tm.modulus > 0 else 1.0
+    tiled_s = tiled * [scale, 1.0]
+    return _lookup_3d(tiled_s, faces, p * [scale, 1.0], vals)
+
+
+def wrap_via_cylinder(source: Mesh, target: Mesh, *, signal: str = "area", n_r: int = 64,
+                      n_theta: int = 256, allow_reflection: bool = False, fit: bool = False,
+                      fit_options: dict | None = None, source_map: AnnulusMap | None = None,
+                      target_map: AnnulusMap | None = None, measure: bool = True
+                      ) -> tuple[Mesh, dict]:
+    """Wrap a cylinder-topology source mesh onto a cylinder-topology target through the
+    periodic strip of their annulus maps (:func:`tissuecarto.parametrize.map_to_annulus`).
+
+    The first boundary loop of each (the shorter, by default) corresponds to the first of the
+    other. The harmonic coordinate ``s`` in [0, 1] is kept, and the angle offset is found by
+    circular cross-correlation of the alignment signal on an (s, theta) grid.
+
+    Parameters
+    ----------
+    source, target : Mesh
+        Meshes with two boundary loops each (µm).
+    signal, n_r, n_theta, allow_reflection, fit, fit_options, measure
+        As in :func:`wrap_via_disk`; ``n_r`` samples ``s``.
+    source_map, target_map : AnnulusMap, optional
+
+    Returns
+    -------
+    wrapped : Mesh
+    report : dict
+    """
+    t0 = time.perf_counter()
+    sm = source_map or map_to_annulus(source)
+    tm = target_map or map_to_annulus(target)
+    fs = _smooth_signal(source, alignment_signal(source, sm.uv, signal))
+    ft = _smooth_signal(target, alignment_signal(target, tm.uv, signal))
+    s = (np.arange(n_r) + 0.5) / n_r
+    th = 2 * np.pi * np.arange(n_theta) / n_theta
+    grid = np.column_stack([np.repeat(s, n_theta), np.tile(th, n_r)])
+    ps = _strip_lookup(sm, grid, fs).reshape(n_r, n_theta)
+    pt = _strip_lookup(tm, grid, ft).reshape(n_r, n_theta)
+    rot = align_circular(ps, pt, allow_reflection=allow_reflection)
+    theta = sm.strip[:, 1]
+    theta = rot.angle - theta if rot.reflected else theta + rot.angle
+    moved = np.column_stack([sm.strip[:, 0], theta])
+    positions = _strip_lookup(tm, moved, target.vertices)
+    report = {"domain": "annulus", "overlap": rot.overlap, "angle": rot.angle,
+              "reflected": rot.reflected, "inner_radius": [sm.inner_radius, tm.inner_radius],
+              "annulus_flipped": [sm.n_flipped, tm.n_flipped]}
+    return _finish(source, target, positions, report, fit, fit_options, t0, measure=measure)
+
+
+# ----------------------------------------------------------------------------------------------
+# dispatch and propagation step
+# ----------------------------------------------------------------------------------------------
+
+def _topology(mesh: Mesh) -> str:
+    n_loops = len(igl.boundary_loop_all(mesh.faces)) if len(mesh.boundary_edges()) else 0
+    chi = mesh.n_vertices - len(mesh.edges) + mesh.n_faces
+    genus = (2 - chi - n_loops) // 2
+    if genus != 0:
+        raise ValueError(f"Moebius wrapping needs genus 0, mesh {mesh.name!r} has genus {genus}")
+    return {0: "sphere", 1: "disk", 2: "cylinder"}.get(n_loops, "other")
+
+
+def wrap_moebius(source: Mesh, target: Mesh, **options) -> tuple[Mesh, dict]:
+    """Wrap through the domain that the meshes' topology calls for: sphere (closed genus 0),
+    disk (one boundary loop) or annulus (two). ``options`` go to that wrap function."""
+    ts, tt = _topology(source), _topology(target)
+    if ts != tt or ts == "other":
+        raise ValueError(f"Moebius wrapping needs meshes of the same topology (closed, one or "
+                         f"two boundary loops); got {ts} ({source.name!r}) and {tt} "
+                         f"({target.name!r})")
+    fn = {"sphere": wrap_via_sphere, "disk": wrap_via_disk, "cylinder": wrap_via_cylinder}[ts]
+    return fn(source, target, **options)
+
+
+_KEY_MAPS: dict = {}
+
+
+def moebius_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *, fit: bool = True,
+                 fit_options: dict | None = None, signal: str = "area", l_max: int = 12,
+                 allow_reflection: bool = False, measure: bool = False, **options
+                 ) -> tuple[Mesh, dict]:
+    """Propagation step for ``propagate(method="moebius")`` and ``tissuecarto wrap``.
+
+    Wraps ``source`` (the keyframe: Moebius propagation is not chained) onto ``target`` by
+    :func:`wrap_moebius` and, by default, fits it onto the target
+    (:func:`tissuecarto.wrapping.fit_surface`). The keyframe's spherical map is computed once
+    and reused for every frame of a movie.
+
+    Parameters
+    ----------
+    source, target : Mesh
+    keyframe : Mesh, optional
+        Unused beyond identifying the keyframe (the source is the keyframe).
+    fit : bool
+        Fit the result onto the target (default True).
+    fit_options : dict, optional
+        Passed to ``fit_surface``.
+    signal, l_max, allow_reflection
+        See :func:`wrap_via_sphere` (``l_max`` only for the sphere).
+    measure : bool
+        Add fidelity to the report (``propagate`` measures it itself).
+    **options
+        Further options for the wrap function of the meshes' topology.
+
+    Returns
+    -------
+    (Mesh, dict)
+    """
+    kind = _topology(source)
+    opts = dict(signal=signal, allow_reflection=allow_reflection, fit=fit,
+                fit_options=fit_options, measure=measure, **options)
+    if kind == "sphere":
+        key = (id(source), source.n_vertices, source.n_faces)
+        cached = _KEY_MAPS.get("sphere")
+        if cached is None or cached[0] != key or cached[1] is not source:
+            with warnings.catch_warnings():
+                warnings.simplefilter("default")
+                cached = (key, source, map_to_sphere(source))
+            _KEY_MAPS["sphere"] = cached
+        opts["source_map"] = cached[2]
+        opts["l_max"] = l_max
+    return wrap_moebius(source, target, **opts)
