@@ -56,11 +56,15 @@ __all__ = [
     "cylinder",
     "ellipsoid",
     "icosphere",
+    "keyframe_uv",
+    "load_ground_truth",
     "plane_patch",
     "preset",
     "render_volume",
+    "save_ground_truth",
     "synthetic_movie",
     "uv_drift",
+    "write_synthetic_movie",
 ]
 
 
@@ -731,3 +735,113 @@ def uv_drift(wrapped: Sequence[Mesh], movie: SyntheticMovie, grid: int = 512,
     return DriftStats(median=float(np.median(vals)), p95=float(np.percentile(vals, 95)),
                       max=float(vals.max()), pairwise_median=np.median(px, axis=-1),
                       pairwise_max=px.max(axis=-1), uv=uv)
+
+
+# --------------------------------------------------------------------------------------------
+# Files: a synthetic movie as a movie folder with a TOML, and its ground truth
+# --------------------------------------------------------------------------------------------
+
+def keyframe_uv(movie: SyntheticMovie, t: int = 0) -> Mesh:
+    """Frame ``t``'s mesh with a UV map suited to the base shape: cylindrical about the long
+    (first) axis for ellipsoids and tubes, spherical for spheres, planar for plane patches
+    (at ``t = 0`` the frame is in its rest orientation)."""
+    from . import uv as uvmod
+
+    mesh = movie.meshes[t]
+    kind = movie.reference.name
+    if kind == "plane":
+        return uvmod.planar_uv(mesh, axis="z")
+    if kind == "sphere":
+        return uvmod.spherical_uv(mesh, axis="x")
+    return uvmod.cylindrical_uv(mesh, axis="x")
+
+
+def save_ground_truth(movie: SyntheticMovie, path: str | os.PathLike) -> Path:
+    """Write the ground truth (reference mesh, its vertices per frame, spots, voxel size,
+    offset, times) to an ``.npz`` file, atomically."""
+    from .io.atomic import atomic_path
+
+    path = Path(path)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(
+            fh, reference_vertices=np.stack(movie.reference_vertices),
+            rest_vertices=movie.reference.vertices, faces=movie.reference.faces,
+            spot_face=movie.spots.face, spot_bary=movie.spots.bary,
+            voxel_size=movie.voxel_size, offset=movie.offset, times=movie.times,
+            shape=np.array(movie.reference.name), channels=np.array(movie.channels))
+    return path
+
+
+def load_ground_truth(path: str | os.PathLike,
+                      meshes: Sequence[Mesh] | None = None) -> SyntheticMovie:
+    """Read a ground truth written by :func:`save_ground_truth` as a :class:`SyntheticMovie`
+    (without volumes; ``meshes`` are the frame meshes if given, else the exact deformed
+    reference surfaces)."""
+    z = np.load(path)
+    ref = Mesh(z["rest_vertices"], z["faces"], name=str(z["shape"]))
+    moved = list(z["reference_vertices"])
+    frames = list(meshes) if meshes is not None else [ref.with_vertices(v) for v in moved]
+    return SyntheticMovie(meshes=frames, volumes=None, voxel_size=z["voxel_size"],
+                          reference=ref, reference_vertices=moved,
+                          spots=MaterialPoints(z["spot_face"], z["spot_bary"]),
+                          channels=[str(c) for c in z["channels"]], times=z["times"],
+                          deformations=(), offset=z["offset"])
+
+
+def write_synthetic_movie(folder: str | os.PathLike, regime: str = "shrinkwrap",
+                          grid: int = 512, offsets: Sequence[float] = (-1.0, 0.0, 1.0),
+                          movie: SyntheticMovie | None = None, **kwargs) -> Path:
+    """Generate (or take) a synthetic movie and write it as a movie folder.
+
+    Writes ``meshes/mesh_{t:04d}.obj``, ``volumes/volume_{t:04d}.tif`` (ImageJ, voxel size in
+    the metadata), ``keyframe_0000.obj`` (frame 0 with a UV map from :func:`keyframe_uv`),
+    ``ground_truth.npz`` and ``movie.toml`` (output folder ``out``).
+
+    Parameters
+    ----------
+    folder : path
+    regime : str
+        The wrapping regime written into the TOML.
+    grid : int
+        Projection grid of the TOML.
+    offsets : sequence of float
+        Normal offsets (µm) of the TOML's projection layers.
+    movie : SyntheticMovie, optional
+        A movie to write; default ``synthetic_movie(**kwargs)``.
+
+    Returns
+    -------
+    Path
+        The TOML file.
+    """
+    from .io.atomic import atomic_write_text
+
+    folder = Path(folder)
+    movie = movie if movie is not None else synthetic_movie(**kwargs)
+    key = keyframe_uv(movie, 0)
+    movie.write(folder, keyframe=key, key_index=0)
+    save_ground_truth(movie, folder / "ground_truth.npz")
+    n = movie.n_frames
+    text = f"""# A synthetic movie written by tissuecarto.synthetic (ground truth: ground_truth.npz)
+[frames]
+mesh = "meshes/mesh_{{t:04d}}.obj"
+image = "volumes/volume_{{t:04d}}.tif"
+times = [0, {n - 1}]
+
+[[keyframes]]
+t = 0
+mesh = "keyframe_0000.obj"
+
+[wrapping]
+regime = "{regime}"
+direction = "forward"
+
+[projection]
+grid = {int(grid)}
+offsets = [{", ".join(f"{float(o):g}" for o in offsets)}]
+normalize = "quantiles"
+
+[output]
+folder = "out"
+"""
+    return atomic_write_text(folder / "movie.toml", text)

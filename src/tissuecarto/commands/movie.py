@@ -1,0 +1,109 @@
+"""``tissuecarto movie``: run a whole movie from a TOML description, check one, or make a
+synthetic movie with ground truth."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "movie", help="wrap and project every frame of a movie (TOML description)",
+        description="Wrap a keyframe's UV map onto every frame of a movie and project every "
+                    "frame; see `tissuecarto movie run --help` and the README for the TOML.")
+    sub = p.add_subparsers(dest="movie_command", metavar="ACTION")
+
+    r = sub.add_parser("run", help="run the pipeline over all frames (resumable)")
+    r.add_argument("toml", help="the movie description (TOML)")
+    r.add_argument("--force", action="store_true",
+                   help="redo every frame, even those whose outputs are up to date")
+    r.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="local worker processes for independent work (default: the TOML's "
+                        "run.workers, else 1)")
+    r.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run independent work on this dask.distributed scheduler")
+    r.add_argument("--output", default=None, metavar="DIR",
+                   help="output folder (overrides the TOML's output.folder)")
+    r.add_argument("--quiet", action="store_true", help="no progress bars, no summary")
+    r.add_argument("--no-report", action="store_true", help="skip report.html and plots")
+    r.set_defaults(func=_run)
+
+    c = sub.add_parser("check", help="validate the TOML and the inputs without running")
+    c.add_argument("toml")
+    c.set_defaults(func=_check)
+
+    s = sub.add_parser("synthetic", help="write a synthetic movie with ground truth + TOML")
+    s.add_argument("folder", help="where to write meshes/, volumes/, a keyframe and movie.toml")
+    s.add_argument("--shape", default="ellipsoid",
+                   choices=["sphere", "ellipsoid", "cylinder", "plane"])
+    s.add_argument("--deformation", default="moderate",
+                   choices=["static", "rigid", "moderate", "large"])
+    s.add_argument("--frames", type=int, default=10)
+    s.add_argument("--regime", default=None,
+                   help="regime written into the TOML (default: shrinkwrap, moebius for "
+                        "'large')")
+    s.add_argument("--grid", type=int, default=512)
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=_synthetic)
+
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def _run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from ..config import load_config
+    from ..errors import ConfigError
+    from ..movie import run_movie
+    from ..report import summarize
+
+    cfg = load_config(args.toml)
+    if args.output:
+        cfg = dataclasses.replace(cfg, output=Path(args.output).resolve())
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers: expected an integer >= 1, got {args.workers}")
+    res = run_movie(cfg, force=args.force, workers=args.workers, scheduler=args.scheduler,
+                    progress=not args.quiet, report=not args.no_report)
+    if not args.quiet:
+        s = summarize(res.frames)
+        print(f"done in {res.seconds:.1f} s: {len(res.frames)} frames "
+              f"(wrapped {len(res.done['wrap'])}, projected {len(res.done['project'])}; "
+              f"up to date {len(res.skipped['project'])})")
+        print(f"regimes: {s['regimes']}; worst fidelity p95 "
+              f"{_f(s['fidelity_p95_um']['wrapped_to_target'])} / "
+              f"{_f(s['fidelity_p95_um']['target_to_wrapped'])} µm (wrapped->target / "
+              f"target->wrapped); flipped UV triangles {s['flipped_uv_total']}")
+        out = res.output
+        print(f"outputs in {out}: movie.tif, movie.ome.zarr, projections/, meshes/"
+              + (", report.html" if not args.no_report else ""))
+    return 0
+
+
+def _f(x) -> str:
+    return "–" if x is None else f"{x:.3g}"
+
+
+def _check(args: argparse.Namespace) -> int:
+    from ..config import load_config
+    from ..movie import preflight
+
+    cfg = load_config(args.toml)
+    pre = preflight(cfg)
+    regimes = sorted({f.regime for f in pre.frames})
+    print(f"{args.toml}: OK — {len(pre.frames)} frames (t={cfg.times[0]}..{cfg.times[-1]}), "
+          f"keyframes {[k.t for k in cfg.keyframes]}, regimes {regimes}, output {cfg.output}")
+    return 0
+
+
+def _synthetic(args: argparse.Namespace) -> int:
+    from ..synthetic import write_synthetic_movie
+
+    regime = args.regime or ("moebius" if args.deformation == "large" else "shrinkwrap")
+    toml = write_synthetic_movie(args.folder, shape=args.shape, deformation=args.deformation,
+                                 n_frames=args.frames, regime=regime, grid=args.grid,
+                                 seed=args.seed)
+    print(f"wrote a synthetic movie of {args.frames} frames; run it with:\n"
+          f"  tissuecarto movie run {toml}", file=sys.stdout)
+    return 0
