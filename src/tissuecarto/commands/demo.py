@@ -1,0 +1,30 @@
+"""``tissuecarto demo``: project a synthetic volume on the embedded midgut mesh."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="run the cartographic projection demo on the embedded example data",
+        description="Give the embedded midgut mesh (frame 1) a UV map, render a synthetic "
+                    "volume with a known pattern on its surface, project it and write a "
+                    "projection TIFF, a preview PNG and a UV-layout PNG into DIR.",
+    )
+    p.add_argument("--out", metavar="DIR", default="tissuecarto-demo",
+                   help="output folder (default: ./tissuecarto-demo)")
+    p.add_argument("--grid", type=int, default=512, help="UV grid size (default 512)")
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ..demo import run_demo
+    from ..errors import ConfigError
+
+    if args.grid < 2:
+        raise ConfigError(f"--grid must be >= 2, got {args.grid}")
+    run_demo(args.out, quiet=args.quiet, grid=args.grid)
+    return 0

@@ -1,0 +1,88 @@
+"""``tissuecarto project MESH IMAGE``: multilayer cartographic projection of one volume."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "project",
+        help="project a volume onto a mesh's UV map (multilayer cartographic projection)",
+        description="Sample IMAGE on the UV map of MESH, on layers offset along the surface "
+                    "normals, and write an ImageJ hyperstack TIFF (layers as Z, channels as C), "
+                    "positions and normals TIFFs and a JSON sidecar into DIR.",
+    )
+    p.add_argument("mesh", metavar="MESH", help="mesh with a UV map (OBJ, ...), µm")
+    p.add_argument("image", metavar="IMAGE", help="volume (TIFF, OME-TIFF, HDF5, Zarr)")
+    p.add_argument("--resolution", "--voxel-size", dest="resolution", type=float, nargs=3,
+                   metavar=("Z", "Y", "X"),
+                   help="voxel size in µm; default: from the image metadata")
+    p.add_argument("--offsets", type=float, nargs="+", default=[0.0], metavar="UM",
+                   help="normal offsets of the layers in µm (default: 0)")
+    p.add_argument("--grid", type=int, default=256, help="UV grid size (default 256)")
+    p.add_argument("--order", type=int, default=1, choices=[0, 1, 3],
+                   help="interpolation order: 0 nearest, 1 trilinear (default), 3 cubic")
+    p.add_argument("--margin", type=float, default=0.0,
+                   help="extend the map by this UV distance beyond the layout (0.01: like the "
+                        "reference implementation; default 0)")
+    p.add_argument("--axes", help="axis order of the image file, e.g. TZCYX")
+    p.add_argument("--time", type=int, help="time index when the file holds several")
+    p.add_argument("--dataset", help="HDF5 dataset / Zarr array inside the file")
+    p.add_argument("--out", metavar="DIR", default=".", help="output folder (default: .)")
+    p.add_argument("--prefix", help="output file prefix (default: the mesh file's stem)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from ..errors import ConfigError
+    from ..io import read_mesh
+    from ..io.outputs import write_projection
+    from ..io.volumes import read_volume
+    from ..projection import FlippedUVWarning, project
+
+    if args.grid < 2:
+        raise ConfigError(f"--grid must be >= 2, got {args.grid}")
+    if not np.all(np.isfinite(args.offsets)):
+        raise ConfigError("--offsets must be finite numbers")
+    if args.resolution is not None and min(args.resolution) <= 0:
+        raise ConfigError(f"--resolution must be positive, got {args.resolution}")
+    if args.margin < 0:
+        raise ConfigError(f"--margin must be >= 0, got {args.margin}")
+    t0 = time.perf_counter()
+    mesh = read_mesh(args.mesh)
+    if mesh.uv is None:
+        raise ConfigError(f"{args.mesh}: the mesh has no UV map (vt lines); give it one first")
+    volume = read_volume(args.image, axes=args.axes, voxel_size=args.resolution,
+                         dataset=args.dataset, time=args.time)
+    n_steps = volume.n_channels * len(args.offsets)
+    with tqdm(total=n_steps, desc="project", unit="layer", disable=args.quiet,
+              file=sys.stderr, leave=False) as bar, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", FlippedUVWarning)
+        proj = project(mesh, volume, offsets=args.offsets, grid=args.grid, order=args.order,
+                       margin=args.margin, progress=bar.update)
+    n_flip = int(proj.params.get("n_flipped_uv", 0))
+    for w in caught:
+        if not issubclass(w.category, FlippedUVWarning):
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    prefix = Path(args.out) / (args.prefix or Path(args.mesh).stem)
+    paths = write_projection(proj, prefix, extra={"command": "project", "mesh": args.mesh,
+                                                   "image": args.image})
+    if not args.quiet:
+        covered = int(proj.mask.sum())
+        flip = f", {n_flip} flipped UV triangles" if n_flip else ""
+        print(f"projected {Path(args.image).name} on {Path(args.mesh).name}: "
+              f"{proj.n_channels} channel(s) x {proj.n_layers} layer(s), {args.grid}x{args.grid} "
+              f"grid, {covered} pixels ({100 * covered / args.grid ** 2:.1f}%){flip} in "
+              f"{time.perf_counter() - t0:.2f} s -> {paths['projection']}")
+    elif n_flip:
+        print(f"warning: {n_flip} flipped UV triangles", file=sys.stderr)
+    return 0

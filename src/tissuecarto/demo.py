@@ -1,0 +1,169 @@
+"""The ``tissuecarto demo``: a cartographic projection of the embedded midgut, end to end.
+
+:func:`run_demo` takes frame 1 of the embedded midgut movie, gives it a cylindrical UV map about
+its long principal axis (then repairs flipped UV triangles), renders a synthetic volume with a
+known fluorescent pattern in a thin shell around the surface, projects it on 3 layers along the
+normals and writes the projection TIFF (ImageJ hyperstack), positions/normals TIFFs, a JSON
+sidecar, a preview PNG, a UV-layout PNG and the mesh with its UV map (OBJ). It checks the
+projection against the known pattern and returns the paths written, so that later steps (the
+whole movie pipeline) can extend it.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["demo_pattern", "demo_volume", "run_demo"]
+
+DEMO_VOXEL_SIZE = (1.5, 1.0, 1.0)  # µm (z, y, x); anisotropic like a light-sheet stack
+DEMO_SHELL_SIGMA = 2.0  # µm, thickness of the fluorescent shell around the surface
+DEMO_OFFSETS = (-2.0, 0.0, 2.0)  # µm
+
+
+def demo_pattern(points: np.ndarray) -> np.ndarray:
+    """The known surface pattern: rings along mesh axis 1 times a modulation along axis 0.
+
+    Parameters
+    ----------
+    points : (p, 3) float64
+        Positions in µm.
+
+    Returns
+    -------
+    (p,) float64
+        Values in [0.1, 1].
+    """
+    p = np.asarray(points, dtype=np.float64)
+    rings = 0.5 + 0.5 * np.cos(2 * np.pi * p[:, 1] / 24.0)
+    mod = 0.5 + 0.5 * np.cos(2 * np.pi * p[:, 0] / 40.0 + 2 * np.pi * p[:, 2] / 60.0)
+    return 0.1 + 0.9 * rings * (0.35 + 0.65 * mod)
+
+
+def demo_volume(mesh, voxel_size=DEMO_VOXEL_SIZE, sigma: float = DEMO_SHELL_SIGMA,
+                pad: float = 8.0):
+    """Render :func:`demo_pattern` in a Gaussian shell around a mesh.
+
+    The intensity at a voxel centre x is ``demo_pattern(x) * exp(-d(x)^2 / (2 sigma^2))`` with
+    d the distance to the surface (µm), computed exactly (AABB tree) in a band of 4 sigma
+    around the surface and taken as infinite outside it.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Surface in µm; its bounding box plus ``pad`` µm sets the volume.
+    voxel_size : (3,) float
+        µm along (z, y, x) = mesh axes (0, 1, 2).
+    sigma : float
+        Shell thickness in µm.
+    pad : float
+        Margin in µm around the mesh.
+
+    Returns
+    -------
+    Volume
+        One float32 channel, origin at the padded bounding-box corner.
+    """
+    from scipy import ndimage
+
+    from .geometry import SurfaceLocator
+    from .io.volumes import Volume
+
+    vs = np.asarray(voxel_size, dtype=np.float64)
+    origin = mesh.vertices.min(axis=0) - pad
+    shape = np.ceil((mesh.vertices.max(axis=0) + pad - origin) / vs).astype(np.int64) + 1
+    # coarse band: voxels near a vertex (EDT of the voxelized vertices), then exact distances
+    hit = np.zeros(shape, dtype=bool)
+    idx = np.clip(np.rint((mesh.vertices - origin) / vs).astype(np.int64), 0, shape - 1)
+    hit[tuple(idx.T)] = True
+    edge = float(np.sqrt(np.median(mesh.face_areas) * 4 / np.sqrt(3)))  # typical edge, µm
+    near = ndimage.distance_transform_edt(~hit, sampling=vs) <= 4 * sigma + edge
+    band = np.flatnonzero(near.ravel())
+    centres = np.column_stack(np.unravel_index(band, tuple(shape))) * vs + origin
+    dist = SurfaceLocator(mesh.vertices, mesh.faces).distance(centres)
+    data = np.zeros(int(np.prod(shape)), dtype=np.float32)
+    data[band] = (demo_pattern(centres) * np.exp(-0.5 * (dist / sigma) ** 2)).astype(np.float32)
+    return Volume(data.reshape(tuple(shape)), voxel_size=tuple(vs), origin=tuple(origin),
+                  name="synthetic_midgut_01", metadata={"pattern": "tissuecarto.demo.demo_pattern",
+                                                        "shell_sigma_um": sigma})
+
+
+def run_demo(out_dir: str | os.PathLike = "tissuecarto-demo", quiet: bool = False,
+             grid: int = 512) -> dict[str, Path]:
+    """Run the demo and write its files into ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : path
+        Output folder (created).
+    quiet : bool
+        Print nothing.
+    grid : int
+        UV grid of the projection.
+
+    Returns
+    -------
+    dict of Path
+        ``projection`` (TIFF), ``positions``, ``normals``, ``json``, ``preview`` (PNG),
+        ``uv_layout`` (PNG), ``mesh`` (OBJ).
+    """
+    from . import datasets
+    from .io import write_mesh
+    from .io.outputs import write_projection
+    from .plots import plot_projection, plot_uv_layout
+    from .projection import FlippedUVWarning, project
+    from .uv import cylindrical_uv, flipped_triangles, repair_uv
+
+    def say(msg: str) -> None:
+        if not quiet:
+            print(msg, flush=True)
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    mesh = datasets.midgut_mesh(1)
+    say(f"mesh: embedded midgut frame 1, {mesh.n_vertices} vertices, {mesh.n_faces} faces")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        uv_mesh = cylindrical_uv(mesh)
+        n_before = int(np.count_nonzero(flipped_triangles(uv_mesh)))
+        uv_mesh = repair_uv(uv_mesh)
+    n_after = int(np.count_nonzero(flipped_triangles(uv_mesh)))
+    say(f"UV map: cylindrical about the long principal axis, flipped triangles {n_before} -> "
+        f"{n_after} after repair")
+    volume = demo_volume(uv_mesh)
+    say(f"volume: synthetic shell pattern, zyx {volume.shape} voxels of "
+        f"{'x'.join(f'{v:g}' for v in volume.voxel_size)} µm")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", FlippedUVWarning)
+        proj = project(uv_mesh, volume, offsets=DEMO_OFFSETS, grid=grid)
+    for w in caught:
+        if not issubclass(w.category, FlippedUVWarning):
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    # check against the known pattern on the surface (layer at offset 0)
+    k0 = int(np.argmin(np.abs(np.asarray(DEMO_OFFSETS))))
+    pos = proj.positions.reshape(3, -1).T[proj.mask.ravel()]
+    expected = demo_pattern(pos.astype(np.float64))
+    got = proj.data[0, k0].ravel()[proj.mask.ravel()]
+    err = np.abs(got - expected)
+    ok = np.isfinite(err)
+    stats = {"median_abs_error": float(np.median(err[ok])) if ok.any() else float("nan"),
+             "p99_abs_error": float(np.quantile(err[ok], 0.99)) if ok.any() else float("nan")}
+
+    prefix = out / "midgut_01"
+    paths = dict(write_projection(proj, prefix, extra={"demo": True, "pattern_check": stats,
+                                                       "flipped_uv_before_repair": n_before}))
+    paths["mesh"] = write_mesh(uv_mesh, out / "midgut_01_uv.obj")
+    paths["uv_layout"] = plot_uv_layout(uv_mesh, out / "midgut_01_uv_layout.png",
+                                        title="midgut frame 1: cylindrical UV map (repaired)")
+    paths["preview"] = plot_projection(proj, out / "midgut_01_preview.png",
+                                       title="synthetic shell pattern, layers at -2, 0, +2 µm")
+    say(f"projection: {proj.n_channels} channel x {proj.n_layers} layers on a {grid}x{grid} UV "
+        f"grid, {int(proj.mask.sum())} pixels covered; pattern recovered on the surface to a "
+        f"median |error| of {stats['median_abs_error']:.4f} (values 0.1..1)")
+    say(f"wrote into {out}/:")
+    for key in ("projection", "preview", "uv_layout", "positions", "normals", "json", "mesh"):
+        say(f"  {key:10s} {paths[key]}")
+    return {k: Path(v) for k, v in paths.items()}

@@ -1,0 +1,751 @@
+"""Cartographic projection: sample a volume on a mesh's UV map, layer by layer along the normals.
+
+Conventions
+-----------
+UV grid (Blender's, and that of existing tissue-cartography outputs): on a grid of ``n`` steps,
+pixel ``(i, j)`` (row i, column j) samples ``uv = (j / (n - 1), 1 - i / (n - 1))``; row 0 is the
+top of the map (v = 1). UV coordinates outside [0, 1] are wrapped modulo 1 per UV vertex.
+
+Inside each UV triangle, positions and normals are interpolated linearly (barycentric) from the
+triangle's corners. The UV triangles are rasterized with numpy (per-triangle bounding boxes of
+pixel centres, expanded in chunks), so that the cost is linear in the number of covered pixels.
+A pixel is inside a triangle when all three barycentric coordinates are >= -1e-9; a pixel that
+several triangles claim (a shared edge, overlapping or flipped UV triangles) goes to the one
+whose smallest barycentric coordinate is largest, ties to the lowest face index, so the result
+is deterministic.
+
+Normals come from the mesh file's per-corner normals when present (OBJ ``vn``), else from the
+area-weighted vertex normals; they are interpolated the same way and renormalized. Layer k
+samples the volume at ``position + offsets[k] * normal`` (µm); positions map to voxel indices by
+``(position - origin) / voxel_size`` with mesh coordinate k paired with volume axis k of
+(z, y, x). Sampling uses :func:`scipy.ndimage.map_coordinates` (order 1: trilinear); points
+outside the volume give NaN, as do pixels outside the UV layout.
+"""
+
+from __future__ import annotations
+
+import itertools
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from .io.volumes import Volume
+from .mesh import Mesh
+
+__all__ = [
+    "FlippedUVWarning",
+    "Projection",
+    "UVRaster",
+    "cross_section",
+    "image_to_vertex_field",
+    "project",
+    "rasterize_uv",
+    "sample_trilinear",
+    "uv_grid",
+    "vertex_field_to_image",
+    "wrap_uv",
+]
+
+_INSIDE_EPS = 1e-9
+_CHUNK = 1 << 21  # candidate pixels per rasterization chunk
+
+
+class FlippedUVWarning(UserWarning):
+    """The UV map has flipped or degenerate triangles; the projection is still made (and
+    deterministic), but the map folds over itself there."""
+
+
+# ----------------------------------------------------------------------------- UV grid
+def wrap_uv(uv: np.ndarray) -> np.ndarray:
+    """(k, 2) UV coordinates with those outside [0, 1] wrapped modulo 1 (1.0 stays 1.0)."""
+    uv = np.asarray(uv, dtype=np.float64)
+    out = uv.copy()
+    outside = (uv < 0.0) | (uv > 1.0)
+    out[outside] = np.mod(uv[outside], 1.0)
+    return out
+
+
+def uv_grid(grid: int) -> np.ndarray:
+    """(2, grid, grid) the (u, v) sampled by each pixel: ``u = j/(n-1)``, ``v = 1 - i/(n-1)``."""
+    t = np.linspace(0.0, 1.0, grid)
+    u = np.broadcast_to(t[None, :], (grid, grid))
+    v = np.broadcast_to(1.0 - t[:, None], (grid, grid))
+    return np.stack([u, v])
+
+
+@dataclass(frozen=True, eq=False)
+class UVRaster:
+    """Which UV triangle each pixel of a grid falls in, with its barycentric coordinates.
+
+    Attributes
+    ----------
+    grid : int
+        Number of pixels per side.
+    pixels : (p,) int64
+        Flat indices (row * grid + col) of the covered pixels, increasing.
+    faces : (p,) int64
+        The face of the mesh covering each of those pixels.
+    bary : (p, 3) float64
+        Barycentric coordinates of the pixel in that face (corner order of ``mesh.faces``).
+    n_flipped : int
+        Number of flipped or degenerate UV triangles in the map.
+    """
+
+    grid: int
+    pixels: np.ndarray
+    faces: np.ndarray
+    bary: np.ndarray
+    n_flipped: int = 0
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(grid, grid) bool, True on pixels covered by the UV layout."""
+        m = np.zeros(self.grid * self.grid, dtype=bool)
+        m[self.pixels] = True
+        return m.reshape(self.grid, self.grid)
+
+    def interpolate(self, corner_values: np.ndarray) -> np.ndarray:
+        """Interpolate per-corner values (m, 3, ...) to the covered pixels -> (p, ...)."""
+        cv = np.asarray(corner_values)
+        return self.interpolate_vertices(cv.reshape((-1,) + cv.shape[2:]),
+                                         3 * self.faces[:, None] + np.arange(3))
+
+    def interpolate_vertices(self, values: np.ndarray, corners: np.ndarray) -> np.ndarray:
+        """Interpolate per-vertex ``values`` (n, ...) given each pixel's corner vertices (p, 3)."""
+        values = np.asarray(values)
+        b = self.bary
+        shape = (-1,) + (1,) * (values.ndim - 1)
+        out = values[corners[:, 0]] * b[:, 0].reshape(shape)
+        out += values[corners[:, 1]] * b[:, 1].reshape(shape)
+        out += values[corners[:, 2]] * b[:, 2].reshape(shape)
+        return out
+
+    def to_image(self, values: np.ndarray, fill: float = np.nan,
+                 dtype=np.float32) -> np.ndarray:
+        """Scatter per-pixel values (p, ...) into an image (..., grid, grid), ``fill`` outside."""
+        values = np.asarray(values)
+        extra = values.shape[1:]
+        out = np.full(extra + (self.grid * self.grid,), fill, dtype=dtype)
+        flat_out = out.reshape(-1, self.grid * self.grid)
+        flat_in = values.reshape(len(values), -1)
+        for k in range(flat_out.shape[0]):  # a few components, not pixels
+            flat_out[k, self.pixels] = flat_in[:, k]
+        return out.reshape(extra + (self.grid, self.grid))
+
+
+def _boxes(lo_r, hi_r, lo_c, hi_c, n1: int):
+    """Integer pixel boxes [ceil(lo), floor(hi)] clipped to the grid; returns (rmin, cmin, h, w)."""
+    eps = 1e-7
+    rmin = np.clip(np.ceil(lo_r - eps), 0, n1).astype(np.int64)
+    rmax = np.clip(np.floor(hi_r + eps), -1, n1).astype(np.int64)
+    cmin = np.clip(np.ceil(lo_c - eps), 0, n1).astype(np.int64)
+    cmax = np.clip(np.floor(hi_c + eps), -1, n1).astype(np.int64)
+    return rmin, cmin, np.maximum(rmax - rmin + 1, 0), np.maximum(cmax - cmin + 1, 0)
+
+
+def _expand_boxes(rmin, cmin, h, w, valid=None):
+    """Yield (ids, rows, cols) of every pixel in every box, in chunks of about ``_CHUNK``."""
+    count = h * w
+    if valid is not None:
+        count = np.where(valid, count, 0)
+    ids = np.flatnonzero(count)
+    if len(ids) == 0:
+        return
+    cum = np.cumsum(count[ids])
+    cuts = np.searchsorted(cum, np.arange(_CHUNK, cum[-1], _CHUNK), side="right")
+    starts = np.unique(np.concatenate([[0], cuts, [len(ids)]]))
+    for a, b in itertools.pairwise(starts):
+        sel = ids[a:b]
+        cnt = count[sel]
+        tot = int(cnt.sum())
+        fid = np.repeat(sel, cnt)
+        local = np.arange(tot, dtype=np.int64) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        wf = w[fid]
+        yield fid, rmin[fid] + local // wf, cmin[fid] + local % wf
+
+
+def _scanline_spans(r0, r1, r2, c0, c1, c2, valid, n1: int):
+    """Yield chunks of (face, row, first column, width) of the pixel runs inside triangles.
+
+    For every triangle and every integer row its (slightly padded) extent touches, the run of
+    integer columns between the triangle's left and right edges on that row. Exact up to a
+    tolerance of 1e-7 pixel, so the runs hold the covered pixels and (almost) nothing else.
+    """
+    eps = 1e-7
+    rmin = np.minimum(np.minimum(r0, r1), r2)
+    rmax = np.maximum(np.maximum(r0, r1), r2)
+    rlo = np.clip(np.ceil(rmin - eps), 0, n1).astype(np.int64)
+    rhi = np.clip(np.floor(rmax + eps), -1, n1).astype(np.int64)
+    nrows = np.where(valid, np.maximum(rhi - rlo + 1, 0), 0)
+    faces = np.flatnonzero(nrows)
+    if len(faces) == 0:
+        return
+    nr = nrows[faces]
+    sf = np.repeat(faces, nr)
+    row = rlo[sf] + np.arange(len(sf), dtype=np.int64) - np.repeat(np.cumsum(nr) - nr, nr)
+    y = row.astype(np.float64)
+    cmin = np.full(len(sf), np.inf)
+    cmax = np.full(len(sf), -np.inf)
+    for ra, rb, ca, cb in ((r0, r1, c0, c1), (r1, r2, c1, c2), (r2, r0, c2, c0)):
+        ra, rb, ca, cb = ra[sf], rb[sf], ca[sf], cb[sf]
+        hit = (y >= np.minimum(ra, rb) - eps) & (y <= np.maximum(ra, rb) + eps)
+        dr = rb - ra
+        flat = np.abs(dr) <= 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.clip(np.where(flat, 0.0, (y - ra) / np.where(flat, 1.0, dr)), 0.0, 1.0)
+        x = ca + t * (cb - ca)
+        lo = np.where(flat, np.minimum(ca, cb), x)
+        hi = np.where(flat, np.maximum(ca, cb), x)
+        np.minimum(cmin, np.where(hit, lo, np.inf), out=cmin)
+        np.maximum(cmax, np.where(hit, hi, -np.inf), out=cmax)
+    ok = np.isfinite(cmin)
+    cl = np.clip(np.ceil(np.where(ok, cmin, 0.0) - eps), 0, n1).astype(np.int64)
+    cr = np.clip(np.floor(np.where(ok, cmax, -1.0) + eps), -1, n1).astype(np.int64)
+    width = np.where(ok, np.maximum(cr - cl + 1, 0), 0)
+    keep = np.flatnonzero(width)
+    sf, row, cl, width = sf[keep], row[keep], cl[keep], width[keep]
+    cum = np.cumsum(width)
+    if len(cum) == 0:
+        return
+    cuts = np.searchsorted(cum, np.arange(_CHUNK, cum[-1], _CHUNK), side="right")
+    starts = np.unique(np.concatenate([[0], cuts, [len(sf)]]))
+    for a, b in itertools.pairwise(starts):
+        yield sf[a:b], row[a:b], cl[a:b], width[a:b]
+
+
+def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0) -> UVRaster:
+    """Rasterize the mesh's UV triangles on a ``grid`` x ``grid`` UV grid.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        A mesh with a UV map (``uv``, ``uv_faces``).
+    grid : int
+        Pixels per side; pixel (i, j) samples uv = (j/(grid-1), 1 - i/(grid-1)).
+    margin : float
+        In UV units. Pixels outside the layout but within this distance of it are covered too,
+        with the barycentric coordinates of their closest point on the layout (so values are
+        continued constantly outward). 0 (default): only pixels inside UV triangles. The
+        reference implementation (blender-tissue-cartography 0.0.5) uses 0.01 (its squared
+        distance threshold 1e-4).
+
+    Returns
+    -------
+    UVRaster
+        Covered pixels, their face and barycentric coordinates (vectorized; no Python loop over
+        pixels or faces, only over chunks of at most ~2M candidate pixels).
+    """
+    if mesh.uv is None:
+        raise ValueError(f"mesh {mesh.name!r} has no UV map; give it one (tissuecarto.uv) first")
+    grid = int(grid)
+    if grid < 2:
+        raise ValueError(f"grid must be >= 2, got {grid}")
+    margin = float(margin)
+    if not margin >= 0:
+        raise ValueError(f"margin must be >= 0, got {margin}")
+    n1 = grid - 1
+    uv, tf, copy_face = _wrapped_copies(mesh.uv, mesh.uv_faces)
+    # pixel coordinates: row = (1 - v) * (n - 1), col = u * (n - 1)
+    pr = (1.0 - uv[:, 1]) * n1
+    pc = uv[:, 0] * n1
+    r0, r1, r2 = pr[tf[:, 0]], pr[tf[:, 1]], pr[tf[:, 2]]
+    c0, c1, c2 = pc[tf[:, 0]], pc[tf[:, 1]], pc[tf[:, 2]]
+    # twice the signed area in (col, row-up) coordinates = signed UV area * n1^2
+    area2 = (c1 - c0) * (r0 - r2) - (c2 - c0) * (r0 - r1)
+    sign = 1.0 if area2.sum() >= 0 else -1.0
+    tiny = 1e-12 * max(np.abs(area2).max(initial=0.0), 1e-300)
+    degenerate = np.abs(area2) <= tiny
+    bad = (area2 * sign < 0) | degenerate
+    n_flipped = len(np.unique(copy_face[bad]))
+
+    pix_parts, face_parts, bary_parts, score_parts = [], [], [], []
+    for sf, row, col0, width in _scanline_spans(r0, r1, r2, c0, c1, c2, ~degenerate, n1):
+        # barycentrics are affine in (row, col): l = alpha(face, row) + beta(face) * col
+        inv = 1.0 / area2[sf]
+        y = row.astype(np.float64)
+        a0 = (y * (c1[sf] - c2[sf]) + c2[sf] * r1[sf] - c1[sf] * r2[sf]) * inv
+        b0 = (r2[sf] - r1[sf]) * inv
+        a1 = (y * (c2[sf] - c0[sf]) + c0[sf] * r2[sf] - c2[sf] * r0[sf]) * inv
+        b1 = (r0[sf] - r2[sf]) * inv
+        tot = int(width.sum())
+        local = np.arange(tot, dtype=np.int64) - np.repeat(np.cumsum(width) - width, width)
+        col = np.repeat(col0, width) + local
+        cf = col.astype(np.float64)
+        l0 = np.repeat(a0, width) + np.repeat(b0, width) * cf
+        l1 = np.repeat(a1, width) + np.repeat(b1, width) * cf
+        l2 = 1.0 - l0 - l1
+        pix_parts.append(np.repeat(row * grid, width) + col)
+        face_parts.append(np.repeat(sf, width))
+        bary_parts.append(np.column_stack([l0, l1, l2]))
+        score_parts.append(np.minimum(np.minimum(l0, l1), l2))
+
+    if pix_parts:
+        pix = np.concatenate(pix_parts)
+        fac = np.concatenate(face_parts)
+        bar = np.concatenate(bary_parts)
+        sco = np.concatenate(score_parts)
+    else:
+        pix = fac = np.zeros(0, dtype=np.int64)
+        bar = np.zeros((0, 3))
+        sco = np.zeros(0)
+    del pix_parts, face_parts, bary_parts, score_parts
+
+    counts = np.bincount(pix, minlength=grid * grid)
+    owner = np.full(grid * grid, -1, dtype=np.int64)
+    single = counts[pix] == 1
+    owner[pix[single]] = np.flatnonzero(single)
+    multi = np.flatnonzero(~single)
+    if len(multi):
+        # deterministic: per pixel, the largest smallest-barycentric, then the lowest face
+        order = np.lexsort((fac[multi], -sco[multi], pix[multi]))
+        m_sorted = multi[order]
+        first = np.ones(len(m_sorted), dtype=bool)
+        first[1:] = pix[m_sorted[1:]] != pix[m_sorted[:-1]]
+        winners = m_sorted[first]
+        owner[pix[winners]] = winners
+    covered = np.flatnonzero(owner >= 0)
+    sel = owner[covered]
+    faces = copy_face[fac[sel]]
+    bary = np.clip(bar[sel], 0.0, 1.0)
+    bary /= bary.sum(axis=1, keepdims=True)
+    if margin > 0 and len(tf):
+        extra = _margin_pixels(uv, tf, pr, pc, owner >= 0, grid, margin)
+        if extra is not None:
+            covered = np.concatenate([covered, extra[0]])
+            faces = np.concatenate([faces, copy_face[extra[1]]])
+            bary = np.concatenate([bary, extra[2]])
+            order = np.argsort(covered, kind="stable")
+            covered, faces, bary = covered[order], faces[order], bary[order]
+    return UVRaster(grid, covered, faces, bary, n_flipped)
+
+
+def _wrapped_copies(uv: np.ndarray, uv_faces: np.ndarray):
+    """UV triangles moved into [0, 1]^2 by integer shifts, one copy per unit cell they overlap.
+
+    A triangle inside one cell (the usual case) is shifted as a whole, which is the same as
+    wrapping its UVs modulo 1; one that straddles a cell border (u from 0.98 to 1.02, say) gets
+    a copy on each side instead of being torn across the map. Returns new UV coordinates
+    (k', 2), triangles (m', 3) into them, and the original face of each copy (m',).
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    tri = uv[uv_faces]  # (m, 3, 2)
+    lo = np.floor(tri.min(axis=1))
+    hi = np.maximum(np.ceil(tri.max(axis=1)) - 1, lo)
+    m = len(uv_faces)
+    if not (np.any(lo != 0) or np.any(hi != 0)):
+        return uv, uv_faces, np.arange(m, dtype=np.int64)
+    nx = (hi[:, 0] - lo[:, 0] + 1).astype(np.int64)
+    ny = (hi[:, 1] - lo[:, 1] + 1).astype(np.int64)
+    cnt = nx * ny
+    rep = np.repeat(np.arange(m, dtype=np.int64), cnt)
+    k = np.arange(int(cnt.sum()), dtype=np.int64) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    sx = (lo[rep, 0] + k % nx[rep]).astype(np.int64)
+    sy = (lo[rep, 1] + k // nx[rep]).astype(np.int64)
+    # new UV vertices: (uv index, shift) pairs, shared between copies with the same shift
+    corner_uv = uv_faces[rep]  # (m', 3)
+    smin = min(sx.min(), sy.min())
+    span = max(sx.max(), sy.max()) - smin + 1
+    shift_code = (sx - smin) * span + (sy - smin)
+    key = corner_uv * (span * span) + shift_code[:, None]
+    ukey, inv = np.unique(key.ravel(), return_inverse=True)
+    src = ukey // (span * span)
+    code = ukey % (span * span)
+    shift = np.column_stack([code // span + smin, code % span + smin]).astype(np.float64)
+    new_uv = uv[src] - shift
+    return new_uv, inv.reshape(-1, 3).astype(np.int64), rep
+
+
+def _margin_pixels(uv, tf, pr, pc, covered_mask, grid, margin):
+    """Pixels outside the layout within ``margin`` (UV units) of it: their closest layout point."""
+    from .geometry import SurfaceLocator
+    from .mesh import boundary_edges
+
+    n1 = grid - 1
+    edges = boundary_edges(tf)  # (e, 2) UV-vertex indices of the layout's boundary
+    if len(edges) == 0:
+        return None
+    rad = margin * n1
+    ra, rb = pr[edges[:, 0]], pr[edges[:, 1]]
+    ca, cb = pc[edges[:, 0]], pc[edges[:, 1]]
+    boxes = _boxes(np.minimum(ra, rb) - rad, np.maximum(ra, rb) + rad,
+                   np.minimum(ca, cb) - rad, np.maximum(ca, cb) + rad, n1)
+    cand = [row * grid + col for _, row, col in _expand_boxes(*boxes)]
+    if not cand:
+        return None
+    cand = np.unique(np.concatenate(cand))
+    cand = cand[~covered_mask[cand]]
+    if len(cand) == 0:
+        return None
+    pts = np.zeros((len(cand), 3))
+    pts[:, 0] = (cand % grid) / n1
+    pts[:, 1] = 1.0 - (cand // grid) / n1
+    loc = SurfaceLocator(np.column_stack([uv, np.zeros(len(uv))]), tf)
+    dist, face, _, bary = loc.query(pts)
+    ok = dist <= margin * (1 + 1e-12)
+    b = np.clip(bary[ok], 0.0, 1.0)
+    b /= b.sum(axis=1, keepdims=True)
+    return cand[ok], face[ok], b
+
+
+# ----------------------------------------------------------------------------- projection
+@dataclass(frozen=True, eq=False)
+class Projection:
+    """A multilayer cartographic projection.
+
+    Attributes
+    ----------
+    data : (channels, layers, grid, grid) float32
+        Volume intensities on the UV grid, layer k at ``offsets[k]`` µm along the normal.
+        NaN outside the UV layout and outside the volume.
+    positions : (3, grid, grid) float32
+        Surface positions in µm (mesh coordinates); NaN outside the UV layout.
+    normals : (3, grid, grid) float32
+        Unit surface normals; NaN outside the UV layout.
+    mask : (grid, grid) bool
+        True where the UV layout covers the pixel.
+    offsets : (layers,) float64
+        Normal offsets in µm.
+    voxel_size : (3,) float
+        Voxel size (z, y, x) in µm of the volume that was sampled.
+    order : int
+        Spline order of the volume sampling (1: trilinear).
+    params : dict
+        Everything else worth recording (mesh and volume names, counts, origin).
+    """
+
+    data: np.ndarray
+    positions: np.ndarray
+    normals: np.ndarray
+    mask: np.ndarray
+    offsets: np.ndarray
+    voxel_size: tuple[float, float, float]
+    order: int = 1
+    params: dict = field(default_factory=dict)
+
+    @property
+    def grid(self) -> int:
+        return int(self.mask.shape[0])
+
+    @property
+    def n_channels(self) -> int:
+        return int(self.data.shape[0])
+
+    @property
+    def n_layers(self) -> int:
+        return int(self.data.shape[1])
+
+    def __repr__(self) -> str:
+        return (f"<Projection: {self.n_channels} channel(s) x {self.n_layers} layer(s) on a "
+                f"{self.grid}x{self.grid} UV grid, {int(self.mask.sum())} pixels covered>")
+
+
+def _as_volume(volume, resolution) -> Volume:
+    if isinstance(volume, Volume):
+        if resolution is not None:
+            return volume.replace(voxel_size=resolution)
+        return volume
+    arr = np.asarray(volume)
+    if resolution is None:
+        raise ValueError("project() got a plain array as volume; give resolution (z, y, x) in µm "
+                         "or pass a tissuecarto.Volume")
+    return Volume(arr, voxel_size=resolution)
+
+
+def project(mesh: Mesh, volume: Volume | np.ndarray,
+            resolution: Sequence[float] | float | None = None,
+            offsets: Sequence[float] = (0.0,), grid: int = 256, order: int = 1,
+            progress: Callable[[int], None] | None = None,
+            margin: float = 0.0, raster: UVRaster | None = None) -> Projection:
+    """Cartographic projection of a volume onto a mesh's UV map.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Surface in µm with a UV map. Per-corner file normals are used when present.
+    volume : Volume or (c, z, y, x) / (z, y, x) array
+        The image. A plain array needs ``resolution``.
+    resolution : (3,) float or float, optional
+        Voxel size in µm (z, y, x); overrides ``volume.voxel_size``.
+    offsets : sequence of float
+        Normal offsets in µm of the layers; 0 is the surface, positive along the normal.
+    grid : int
+        UV grid steps per side.
+    order : int
+        Spline order for sampling the volume: 0 nearest, 1 trilinear (default), 3 cubic.
+    progress : callable, optional
+        Called with 1 after each (channel, layer) is sampled (e.g. ``tqdm.update``).
+    margin : float
+        UV distance within which pixels outside the layout still get the values of their
+        closest layout point (see :func:`rasterize_uv`); 0.01 reproduces the reference
+        implementation's masks. Default 0: NaN outside the UV triangles.
+    raster : UVRaster, optional
+        A precomputed :func:`rasterize_uv` of this mesh's UV map at this ``grid`` (reused across
+        frames that share a UV map and connectivity); ``margin`` is then ignored.
+
+    Returns
+    -------
+    Projection
+        ``data`` (channels, layers, grid, grid) float32, ``positions`` and ``normals``
+        (3, grid, grid) float32, ``mask`` (grid, grid) bool.
+
+    Warns
+    -----
+    FlippedUVWarning
+        With the number of flipped or degenerate UV triangles, when there are any.
+    """
+    vol = _as_volume(volume, resolution)
+    offs = np.atleast_1d(np.asarray(offsets, dtype=np.float64))
+    if offs.ndim != 1 or not np.all(np.isfinite(offs)):
+        raise ValueError(f"offsets must be finite numbers, got {offsets!r}")
+    order = int(order)
+    if not 0 <= order <= 5:
+        raise ValueError(f"order must be 0..5, got {order}")
+    own_raster = raster is None
+    if own_raster:
+        raster = rasterize_uv(mesh, grid, margin=margin)
+    elif raster.grid != grid:
+        raise ValueError(f"raster was made for grid {raster.grid}, not {grid}")
+    if raster.n_flipped:
+        warnings.warn(
+            f"mesh {mesh.name!r}: {raster.n_flipped} flipped or degenerate UV triangle(s); "
+            f"those parts of the map fold over (repair with tissuecarto.uv)",
+            FlippedUVWarning, stacklevel=2)
+
+    corners = mesh.faces[raster.faces]  # (p, 3) vertex indices
+    pos = raster.interpolate_vertices(mesh.vertices, corners)  # (p, 3) float64, µm
+    if mesh.normals is not None:
+        nrm = raster.interpolate_vertices(mesh.normals, mesh.normal_faces[raster.faces])
+    else:
+        nrm = raster.interpolate_vertices(mesh.vertex_normals, corners)
+    norm = np.sqrt(np.einsum("pd,pd->p", nrm, nrm))[:, None]
+    nrm /= np.where(norm > 0, norm, 1.0)
+
+    n_c, n_l = vol.n_channels, len(offs)
+    npx = grid * grid
+    data = np.full((n_c, n_l, npx), np.nan, dtype=np.float32)
+    origin = np.asarray(vol.origin)
+    inv_vs = 1.0 / np.asarray(vol.voxel_size)
+    base = ((pos - origin) * inv_vs).T.copy()  # (3, p) voxel coordinates of the surface
+    step = (nrm * inv_vs).T.copy()
+    coords = np.empty_like(base)
+    for c in range(n_c):
+        channel = vol.data[c]
+        if order > 1:
+            channel = ndimage.spline_filter(channel, order=order, output=np.float32)
+        for k, o in enumerate(offs):
+            np.multiply(step, o, out=coords)
+            coords += base
+            if order == 1:
+                data[c, k, raster.pixels] = sample_trilinear(channel, coords)
+            else:
+                data[c, k, raster.pixels] = ndimage.map_coordinates(
+                    channel, coords, order=order, mode="constant", cval=np.nan,
+                    prefilter=False, output=np.float32)
+            if progress is not None:
+                progress(1)
+    params = {
+        "mesh": mesh.name, "n_vertices": mesh.n_vertices, "n_faces": mesh.n_faces,
+        "volume": vol.name, "volume_shape": list(vol.shape), "origin": list(vol.origin),
+        "n_flipped_uv": raster.n_flipped, "margin": float(margin) if own_raster else None,
+        "normals_from": "file" if mesh.normals is not None
+        else "vertex", "grid": grid,
+    }
+    return Projection(
+        data=data.reshape(n_c, n_l, grid, grid),
+        positions=raster.to_image(pos),
+        normals=raster.to_image(nrm),
+        mask=raster.mask,
+        offsets=offs,
+        voxel_size=vol.voxel_size,
+        order=order,
+        params=params,
+    )
+
+
+def sample_trilinear(volume: np.ndarray, coords: np.ndarray) -> np.ndarray:
+    """Trilinear interpolation of a 3D array at fractional voxel coordinates.
+
+    Same values as ``scipy.ndimage.map_coordinates(volume, coords, order=1, mode="constant",
+    cval=nan)`` (points outside [0, n-1] on any axis give NaN), about 1.5x faster: the eight
+    corner values are gathered from the flat array and blended in float32.
+
+    Parameters
+    ----------
+    volume : (z, y, x) array
+        Any real dtype; float32 arithmetic.
+    coords : (3, p) float
+        Voxel coordinates (z, y, x) of the sample points.
+
+    Returns
+    -------
+    (p,) float32
+    """
+    vol = np.asarray(volume)
+    nz, ny, nx = vol.shape
+    if min(nz, ny, nx) < 2:
+        return ndimage.map_coordinates(vol, coords, order=1, mode="constant", cval=np.nan,
+                                       prefilter=False, output=np.float32)
+    flat = vol.reshape(-1) if vol.flags.c_contiguous else np.ascontiguousarray(vol).reshape(-1)
+    z, y, x = coords
+    with np.errstate(invalid="ignore"):
+        ok = (z >= 0) & (z <= nz - 1) & (y >= 0) & (y <= ny - 1) & (x >= 0) & (x <= nx - 1)
+    zi = np.clip(np.where(ok, z, 0.0).astype(np.int64), 0, nz - 2)
+    yi = np.clip(np.where(ok, y, 0.0).astype(np.int64), 0, ny - 2)
+    xi = np.clip(np.where(ok, x, 0.0).astype(np.int64), 0, nx - 2)
+    fz = (z - zi).astype(np.float32)
+    fy = (y - yi).astype(np.float32)
+    fx = (x - xi).astype(np.float32)
+    base = zi
+    base *= ny
+    base += yi
+    base *= nx
+    base += xi
+    del zi, yi, xi
+    sy, sz = nx, nx * ny
+
+    def lerp_x(offset: int) -> np.ndarray:
+        lo = flat.take(base + offset).astype(np.float32, copy=False)
+        hi = flat.take(base + (offset + 1)).astype(np.float32, copy=False)
+        hi -= lo
+        hi *= fx
+        hi += lo
+        return hi
+
+    c00, c01 = lerp_x(0), lerp_x(sy)
+    c01 -= c00
+    c01 *= fy
+    c00 += c01
+    c10, c11 = lerp_x(sz), lerp_x(sz + sy)
+    c11 -= c10
+    c11 *= fy
+    c10 += c11
+    c10 -= c00
+    c10 *= fz
+    c00 += c10
+    c00[~ok] = np.nan
+    return c00
+
+
+# ----------------------------------------------------------------------------- fields
+def vertex_field_to_image(mesh: Mesh, values: np.ndarray, grid: int = 256,
+                          raster: UVRaster | None = None) -> np.ndarray:
+    """Interpolate a per-vertex field onto the UV grid.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Mesh with a UV map.
+    values : (n,) or (n, d) array
+        One value (or vector) per 3D vertex, e.g. curvature or area distortion.
+    grid : int
+        UV grid steps per side.
+    raster : UVRaster, optional
+        Precomputed rasterization (same mesh UV map and grid).
+
+    Returns
+    -------
+    (grid, grid) or (d, grid, grid) float32
+        Barycentric interpolation inside the UV triangles; NaN outside the layout.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    if values.shape[0] != mesh.n_vertices:
+        raise ValueError(f"values must have one row per vertex ({mesh.n_vertices}), got "
+                         f"{values.shape[0]}")
+    if raster is None:
+        raster = rasterize_uv(mesh, grid)
+    return raster.to_image(raster.interpolate(values[mesh.faces]))
+
+
+def image_to_vertex_field(mesh: Mesh, image: np.ndarray) -> np.ndarray:
+    """Sample a UV image at the mesh's UV coordinates and average over seam copies.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Mesh with a UV map.
+    image : (grid, grid) or (d, grid, grid) array
+        An image on the UV grid (pixel (i, j) at uv = (j/(n-1), 1 - i/(n-1))); NaN pixels
+        (outside the layout) are ignored by the bilinear interpolation.
+
+    Returns
+    -------
+    (n,) or (n, d) float64
+        Per-vertex values; NaN where no valid pixel is near a vertex.
+    """
+    if mesh.uv is None:
+        raise ValueError(f"mesh {mesh.name!r} has no UV map")
+    img = np.asarray(image, dtype=np.float64)
+    squeeze = img.ndim == 2
+    if squeeze:
+        img = img[None]
+    if img.ndim != 3 or img.shape[1] != img.shape[2]:
+        raise ValueError(f"image must be (grid, grid) or (d, grid, grid), got {image.shape}")
+    n1 = img.shape[1] - 1
+    uv = wrap_uv(mesh.uv)
+    coords = np.stack([(1.0 - uv[:, 1]) * n1, uv[:, 0] * n1])
+    valid = np.isfinite(img)
+    out = np.empty((len(uv), img.shape[0]))
+    for d in range(img.shape[0]):
+        w = ndimage.map_coordinates(valid[d].astype(np.float64), coords, order=1, mode="nearest")
+        v = ndimage.map_coordinates(np.where(valid[d], img[d], 0.0), coords, order=1,
+                                    mode="nearest")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[:, d] = np.where(w > 1e-12, v / np.where(w > 1e-12, w, 1.0), np.nan)
+    per_vertex = _nanmean_to_vertex(mesh, out)
+    return per_vertex[:, 0] if squeeze else per_vertex
+
+
+def _nanmean_to_vertex(mesh: Mesh, uv_values: np.ndarray) -> np.ndarray:
+    idx = mesh.uv_to_vertex()
+    ok = idx >= 0
+    vals = uv_values[ok]
+    fin = np.isfinite(vals)
+    acc = np.zeros((mesh.n_vertices, vals.shape[1]))
+    cnt = np.zeros((mesh.n_vertices, vals.shape[1]))
+    np.add.at(acc, idx[ok], np.where(fin, vals, 0.0))
+    np.add.at(cnt, idx[ok], fin.astype(np.float64))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(cnt > 0, acc / np.where(cnt > 0, cnt, 1.0), np.nan)
+
+
+# ----------------------------------------------------------------------------- cross sections
+def cross_section(mesh: Mesh, volume: Volume, axis: int, index: int, width: float | None = None,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A slice of the volume with the mesh vertices and normals near it, for overlay plots.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    volume : Volume
+    axis : int
+        Spatial axis to slice: 0 (z), 1 (y) or 2 (x).
+    index : int
+        Voxel index along that axis.
+    width : float, optional
+        Half-thickness in µm of the slab whose vertices are returned; default one voxel.
+
+    Returns
+    -------
+    image : (c, a, b) array
+        The slice, remaining axes in (z, y, x) order.
+    points : (q, 2) float64
+        In-slice voxel coordinates (along the two remaining axes) of the vertices in the slab.
+    normals : (q, 2) float64
+        The vertex normals' in-slice components (in voxel units, for quiver plots).
+    """
+    if axis not in (0, 1, 2):
+        raise ValueError(f"axis must be 0, 1 or 2, got {axis}")
+    if not 0 <= index < volume.shape[axis]:
+        raise ValueError(f"index {index} out of range 0..{volume.shape[axis] - 1}")
+    vs = np.asarray(volume.voxel_size)
+    w = vs[axis] if width is None else float(width)
+    image = np.take(volume.data, index, axis=axis + 1)
+    vox = volume.to_voxels(mesh.vertices)
+    near = np.abs((vox[:, axis] - index) * vs[axis]) <= w
+    keep = [a for a in range(3) if a != axis]
+    pts = vox[near][:, keep]
+    nrm = (mesh.vertex_normals[near] / vs)[:, keep]
+    return image, pts, nrm
