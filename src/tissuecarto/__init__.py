@@ -4,7 +4,11 @@ __version__ = "0.1.0"
 
 from .errors import ConfigError, MeshFormatError, TissuecartoError, VolumeFormatError
 from .io import read_mesh, write_mesh
+from .io.outputs import write_projection
+from .io.volumes import Volume, normalize_quantiles, read_volume, subsample
 from .mesh import Mesh
+from .projection import (FlippedUVWarning, Projection, image_to_vertex_field, project,
+                         rasterize_uv, vertex_field_to_image)
 from .registration import (RegistrationError, RegistrationWarning, align_by_inertia, icp,
                            procrustes, register)
 from .uv import (cylindrical_uv, flipped_triangles, make_uv, planar_uv, repair_uv,
@@ -33,4 +37,15 @@ __all__ = [
     "icp",
     "procrustes",
     "register",
+    "FlippedUVWarning",
+    "Projection",
+    "Volume",
+    "image_to_vertex_field",
+    "normalize_quantiles",
+    "project",
+    "rasterize_uv",
+    "read_volume",
+    "subsample",
+    "vertex_field_to_image",
+    "write_projection",
 ]
