@@ -370,7 +370,7 @@ def align_by_inertia(source_pts: np.ndarray, target_pts: np.ndarray, scale: bool
                                  distance_upper_bound=cap_s)
             return np.minimum(d1, cap_t).mean() + np.minimum(d2, cap_s).mean() * to_t
 
-        coarse = np.array([score(T, 250, 1.0) for T in transforms])  # a few dozen candidates
+        coarse = np.array([score(T, 128, 1.0) for T in transforms])  # a few dozen candidates
         finalists = np.argsort(coarse, kind="stable")[:3]
         fine = np.array([score(transforms[i], n_samples, 0.0) for i in finalists])
         best = int(finalists[int(np.argmin(fine))])
@@ -408,11 +408,8 @@ def _umeyama(X: np.ndarray, Y: np.ndarray, w: np.ndarray | None, scale: bool,
 
 def _affine_fit(X: np.ndarray, Y: np.ndarray, w: np.ndarray | None) -> np.ndarray:
     H = np.hstack([X - X.mean(0), np.ones((len(X), 1))])
-    if w is not None:
-        sw = np.sqrt(w)[:, None]
-        M, *_ = np.linalg.lstsq(H * sw, Y * sw, rcond=None)
-    else:
-        M, *_ = np.linalg.lstsq(H, Y, rcond=None)
+    Hw = H if w is None else H * w[:, None]
+    M = np.linalg.solve(Hw.T @ H, Hw.T @ Y)  # (4, 3); 4 unknowns per coordinate
     A = M[:3].T
     return _affine(A, M[3] - A @ X.mean(0))
 
@@ -489,8 +486,13 @@ def _point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray, w: np.ndar
         cols.append(np.einsum("ij,ij->i", n, d)[:, None])
     J = np.hstack(cols)
     r = np.einsum("ij,ij->i", n, q - p)
-    sw = np.sqrt(w)[:, None]
-    x, *_ = np.linalg.lstsq(J * sw, r * sw[:, 0], rcond=None)
+    # normal equations of the small (6 or 7 unknowns) weighted least-squares problem, with the
+    # columns scaled to unit norm for conditioning
+    Jw = J * w[:, None]
+    A = Jw.T @ J
+    b = Jw.T @ r
+    d_ = np.sqrt(np.maximum(np.diag(A), 1e-300))
+    x = np.linalg.lstsq(A / np.outer(d_, d_), b / d_, rcond=1e-12)[0] / d_
     R = _rotvec(x[:3])
     s = float(np.exp(x[6])) if scale else 1.0
     L = s * R
@@ -547,9 +549,12 @@ def icp(source_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarray | No
     -------
     transform : (4, 4) float64
     report : dict
-        ``errors``: mean match distance in µm before each update and after the last one
-        (length ``iterations + 1``); ``rms_errors`` likewise; ``iterations``; ``converged``;
-        ``n_samples``; ``n_used`` (matches kept after trimming); ``seconds``.
+        ``errors``: mean match distance in µm (point to plane while that objective is used)
+        of each evaluated transform, the last one being the returned transform's;
+        ``rms_errors`` likewise; ``iterations`` (updates made); ``converged``;
+        ``switched_to_point_to_point`` (the iteration at which a point-to-plane run that
+        overshot or stalled went on point to point, or None); ``n_samples``; ``n_used``
+        (matches kept after trimming); ``seconds``.
     """
     t0 = time.perf_counter()
     src = _points(source_pts, "source points")
@@ -586,6 +591,8 @@ def icp(source_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarray | No
     previous = T
     step = np.inf  # largest displacement of the sample's bounding box by the last update
     corners = np.array(np.meshgrid(*zip(sample.min(0), sample.max(0)))).reshape(3, -1).T
+    mode_start = 0  # errors before this index were measured with the other objective
+    switched_at = None
     while True:
         moved = _apply(T, sample)
         dist, idx = tree.query(moved)
@@ -598,20 +605,27 @@ def icp(source_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarray | No
         dk = dist[keep]
         errors.append(float(dk.mean()))
         rms.append(float(np.sqrt(np.mean(dk * dk))))
-        if errors[-1] <= floor or step <= tolerance * extent or (
-                len(errors) > 1 and abs(errors[-2] - errors[-1]) <= tolerance * errors[-2]):
+        e = errors[mode_start:]
+        if e[-1] <= floor or step <= tolerance * extent or (
+                len(e) > 1 and abs(e[-2] - e[-1]) <= tolerance * e[-2]):
             converged = True
             break
-        if len(errors) > 2 and abs(errors[-3] - errors[-1]) <= tolerance * errors[-3]:
+        if len(e) > 2 and abs(e[-3] - e[-1]) <= tolerance * e[-3]:
             # a two-cycle between two sets of matches: settle on the better of the two
             converged = True
-            if errors[-2] < errors[-1]:
+            if e[-2] < e[-1]:
                 T = previous
                 errors.append(errors[-2])
                 rms.append(rms[-2])
             break
         if it >= max_iterations:
             break
+        if use_plane and ((len(e) > 1 and e[-1] > 1.01 * e[-2]) or len(e) > 30):
+            # far from a fit the linearized point-to-plane step can overshoot or circle;
+            # finish with point-to-point steps, which never increase their error
+            use_plane, switched_at, mode_start = False, it, len(errors)
+            step = np.inf
+            continue
         matched = tgt[idx[keep]]
         if use_plane:
             w = np.full(len(dk), 1.0 / len(dk))
@@ -628,7 +642,7 @@ def icp(source_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarray | No
                       f"change {abs(errors[-2] - errors[-1]) / max(errors[-2], 1e-300):.2g})",
                       RegistrationWarning, stacklevel=2)
     return T, {"errors": errors, "rms_errors": rms, "iterations": it, "converged": converged,
-               "n_samples": len(sample), "n_used": int(n_keep),
+               "switched_to_point_to_point": switched_at, "n_samples": len(sample), "n_used": int(n_keep),
                "seconds": time.perf_counter() - t0}
 
 
