@@ -26,17 +26,19 @@ import warnings
 import numpy as np
 import scipy.sparse as sp
 
-from .geometry import SurfaceLocator, uniform_laplacian
+from .geometry import SurfaceLocator
 from .mesh import Mesh
 from .smoothing import umbrella_operator
 
 __all__ = [
     "FlippedNormalsWarning",
+    "cover",
     "fit_surface",
     "flipped_faces",
     "shrinkwrap",
     "shrinkwrap_step",
     "smooth_on_surface",
+    "untangle",
 ]
 
 
@@ -45,6 +47,26 @@ class FlippedNormalsWarning(UserWarning):
 
 
 # ---------------------------------------------------------------------- helpers
+def _graph_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    """(n, n) PSD graph Laplacian ``D - A`` with unit edge weights (built without sorting)."""
+    i = faces.ravel()
+    j = np.roll(faces, -1, axis=1).ravel()
+    a = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
+    a = a + a.T
+    a.data[:] = 1.0
+    d = np.asarray(a.sum(axis=1)).ravel()
+    return (sp.diags(d) - a).tocsr()
+
+
+def _adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    i = faces.ravel()
+    j = np.roll(faces, -1, axis=1).ravel()
+    a = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
+    a = a + a.T
+    a.data[:] = 1.0
+    return a
+
+
 def _locator(target: Mesh, locator: SurfaceLocator | None) -> SurfaceLocator:
     if locator is not None:
         return locator
@@ -202,26 +224,136 @@ def smooth_on_surface(mesh: Mesh, target: Mesh, iterations: int = 10, step: floa
 
 
 def _coverage_rows(wrapped_vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
-                   threshold: float):
-    """Closest points on the wrapped surface of target points farther than ``threshold``.
+                   threshold: float, point_normals: np.ndarray | None = None,
+                   min_cos: float = -1.0):
+    """Closest points on the wrapped surface of target points farther than ``threshold``
+    (and, with ``point_normals``, whose normal agrees with the wrapped face's normal).
 
     Returns the selection, the sparse (p, n) barycentric matrix B with ``B @ X`` the
     closest points, and the distances.
     """
+    from .geometry import face_normals
+
     loc = SurfaceLocator(wrapped_vertices, faces)
     dist, face, _, bary = loc.query(points)
-    sel = np.flatnonzero(dist > threshold)
+    ok = dist > threshold
+    if point_normals is not None and min_cos > -1.0:
+        fn = face_normals(wrapped_vertices, faces[face])
+        ok &= np.einsum("ij,ij->i", fn, point_normals) > min_cos
+    sel = np.flatnonzero(ok)
     rows = np.repeat(np.arange(len(sel)), 3)
     cols = faces[face[sel]].ravel()
     b = sp.csr_matrix((bary[sel].ravel(), (rows, cols)), shape=(len(sel), len(wrapped_vertices)))
     return sel, b, dist
 
 
-def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 4,
-                stiffness: float | tuple[float, ...] = (4.0, 2.0, 1.0, 0.5),
+def _dilate_vertices(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray:
+    m = mask.astype(np.float64)
+    for _ in range(int(rings)):
+        m = m + adjacency @ m
+    return m > 0
+
+
+def untangle(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None, rings: int = 2,
+             iterations: int = 5, max_rounds: int = 6, step: float = 0.5, fixed=None
+             ) -> tuple[Mesh, int]:
+    """Remove flipped faces of a mesh lying on ``target`` by local on-surface smoothing.
+
+    The vertices of flipped faces (see :func:`flipped_faces`) and ``rings`` rings around them
+    are smoothed on the target surface (:func:`smooth_on_surface` restricted to them); the
+    region grows by one ring per round until no face is flipped or ``max_rounds`` is reached.
+    Vertices outside the region, and ``fixed`` ones (bool mask or indices), do not move.
+
+    Returns
+    -------
+    mesh : Mesh
+        On the target surface, same connectivity and UV map.
+    flipped : int
+        Faces still flipped at the end (0 on success).
+    """
+    loc = _locator(target, locator)
+    flips = flipped_faces(mesh, target, loc)
+    if not flips.any():
+        return mesh, 0
+    adj = _adjacency(mesh.faces, mesh.n_vertices)
+    out = mesh
+    for r in range(int(max_rounds)):
+        bad = np.zeros(mesh.n_vertices, dtype=bool)
+        bad[mesh.faces[flips].ravel()] = True
+        active = _dilate_vertices(bad, adj, rings + r)
+        out = smooth_on_surface(out, target, iterations=iterations, step=step, locator=loc,
+                                active=active, fixed=fixed)
+        flips = flipped_faces(out, target, loc)
+        if not flips.any():
+            break
+    return out, int(flips.sum())
+
+
+def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None = None,
+          max_rounds: int = 4) -> tuple[Mesh, np.ndarray]:
+    """Make a mesh lying on ``target`` cover it: insert vertices where it misses the target.
+
+    Target vertices farther than ``threshold`` (µm) from the mesh are the misses. Each round,
+    the misses that are the farthest within ``radius`` of each other become new mesh vertices:
+    the face of the mesh closest to the miss is split in three at the closest point (its new UV
+    vertex interpolated there, see :func:`tissuecarto.remesh.insert_vertices`) and the new vertex
+    is placed on the target vertex itself. Thin features of the target that a smooth fit cannot
+    follow (slivers, sharp spikes) are reached this way.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        A mesh on the target surface (e.g. after :func:`fit_surface`).
+    target : Mesh
+    threshold : float
+        Largest allowed distance (µm) from a target vertex to the mesh.
+    radius : float, optional
+        Suppression radius (µm) among misses of one round; default ``4 * threshold``.
+    max_rounds : int
+
+    Returns
+    -------
+    mesh : Mesh
+        The mesh with vertices inserted (old vertices and UV vertices unchanged, first).
+    inserted : (p,) int64
+        Indices of the inserted vertices.
+    """
+    from scipy.spatial import cKDTree
+
+    from .remesh import insert_vertices
+
+    r = 4.0 * threshold if radius is None else float(radius)
+    n0 = mesh.n_vertices
+    out = mesh
+    tv = target.vertices
+    for _ in range(int(max_rounds)):
+        dist, face, _, bary = SurfaceLocator(out.vertices, out.faces).query(tv)
+        far = np.flatnonzero(dist > threshold)
+        if len(far) == 0:
+            break
+        # local maxima of the distance among the misses (non-maximum suppression)
+        tree = cKDTree(tv[far])
+        nbrs = tree.query_ball_point(tv[far], r)
+        dfar = dist[far]
+        lens = np.fromiter((len(x) for x in nbrs), dtype=np.int64, count=len(far))
+        flat = np.concatenate([np.asarray(x, dtype=np.int64) for x in nbrs])
+        owner = np.repeat(np.arange(len(far)), lens)
+        best = np.full(len(far), -np.inf)
+        np.maximum.at(best, owner, dfar[flat])
+        pick = far[dfar >= best]
+        # one insertion per face: the farthest miss
+        pick = pick[np.argsort(-dist[pick])]
+        _, first = np.unique(face[pick], return_index=True)
+        pick = pick[first]
+        out = insert_vertices(out, face[pick], bary[pick], positions=tv[pick])
+    return out, np.arange(n0, out.n_vertices)
+
+
+def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
+                stiffness: float | tuple[float, ...] = (2.0, 1.0, 0.5),
                 coverage: float = 1.0, coverage_threshold: float = 0.0,
-                project: bool = True, smooth: int = 5, incremental: bool = False,
-                tolerance: float = 0.0,
+                tolerance: float = 0.25, incremental: bool = True, min_cos: float = 0.0,
+                project: bool = True, smooth: int = 0,
                 locator: SurfaceLocator | None = None, return_info: bool = False):
     """Non-rigid fit of ``source`` onto ``target`` that lands on it *and* covers it.
 
@@ -229,16 +361,19 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 4,
     factorization) ::
 
         min_X  sum_i |x_i - c_i|^2                    (source vertex -> closest target point)
-             + coverage * sum_j |B_j X - t_j|^2        (target vertex -> closest wrapped point)
-             + stiffness * sum_(i,k) |(x_i - x_k) - (x0_i - x0_k)|^2   (membrane, over edges)
+             + coverage * r * sum_j |B_j X - t_j|^2    (target vertex -> closest fitted point)
+             + stiffness * sum_(i,k) |(x_i - x_k) - (y_i - y_k)|^2   (membrane, over edges)
 
     where ``c_i`` is the closest point on the target to the current ``x_i``, ``B_j X`` is the
     closest point on the current fit to target vertex ``t_j`` written in barycentric
-    coordinates of its face, and ``x0`` are the source positions. The second term pulls the fit
-    into constrictions that a plain closest-point wrap bridges over; the membrane term keeps the
-    displacement smooth so triangles do not tangle. The stiffness decreases over the rounds
-    (coarse to fine). Afterwards the vertices are projected onto the target and smoothed on it
-    (:func:`smooth_on_surface`).
+    coordinates of its face, ``r`` the ratio of source to target vertex counts, and ``y`` the
+    positions before the round (``incremental``) or the source positions. The coverage term
+    pulls the fit into constrictions and folds that a plain closest-point wrap bridges over; the
+    membrane term keeps the displacement smooth so triangles do not tangle. The stiffness
+    decreases over the rounds (coarse to fine). Rounds stop early once both distances are below
+    ``tolerance``. Finally (``project``) the vertices are moved to their closest points on the
+    target and any triangle that came out flipped is untangled by local on-surface smoothing
+    (:func:`untangle`).
 
     Parameters
     ----------
@@ -248,7 +383,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 4,
     target : Mesh
         The surface to fit; any connectivity.
     iterations : int
-        Rounds of (closest points both ways -> sparse solve).
+        At most this many rounds of (closest points both ways -> sparse solve).
     stiffness : float or tuple of float
         Membrane weight per round (a tuple gives one value per round; the last value repeats).
         Dimensionless: 1 balances the data term of one vertex against the stretch of its edges.
@@ -257,15 +392,25 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 4,
         gives a regularized shrink-wrap).
     coverage_threshold : float
         Only target vertices farther than this from the current fit (µm) enter the coverage term.
+    tolerance : float
+        Stop the rounds once the largest distance both ways (µm) is below this.
+    min_cos : float
+        Correspondences whose normals (source vertex normal vs target face normal, target
+        vertex normal vs fitted face normal) make a cosine below this are dropped: they pair
+        opposite sides of thin folds. -1 keeps all.
+    incremental : bool
+        Regularize each round's displacement (True: allows large total deformation) or the total
+        displacement from the source (False: stiffer).
     project : bool
-        Project the result onto the target and smooth it on the surface (``smooth`` rounds).
-        Without it the result is the last least-squares solution (close to, not on, the target).
+        Project the result onto the target and untangle flipped triangles. Without it the
+        result is the last least-squares solution (close to, not on, the target).
     smooth : int
-        Rounds of on-surface smoothing after the projection.
+        Rounds of global on-surface smoothing after the projection (evens out triangles; may
+        pull vertices out of thin folds, so 0 by default).
     locator : SurfaceLocator, optional
         A prebuilt closest-point structure of ``target``.
     return_info : bool
-        Also return a dict with per-round residuals (max/mean distances in µm).
+        Also return a dict: per-round distances (µm) and ``flipped_faces`` left.
 
     Returns
     -------
@@ -281,48 +426,119 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 4,
     stiff = np.atleast_1d(np.asarray(stiffness, dtype=np.float64))
     if np.any(stiff < 0) or coverage < 0:
         raise ValueError("stiffness and coverage must be non-negative")
-    k = -uniform_laplacian(faces, n)  # PSD graph Laplacian D - A
-    kx0 = k @ x0
-    # per-vertex area weights, normalized to mean 1, so the data terms are area integrals
+    k = _graph_laplacian(faces, n)
     tv = target.vertices
     ratio = n / max(len(tv), 1)
-    info = {"rounds": []}
-    eye = sp.eye(n, format="csr")
+    info: dict = {"rounds": []}
     for it in range(int(iterations)):
         lam = float(stiff[min(it, len(stiff) - 1)])
-        d_fwd, _, c, _ = loc.query(x)
-        a = eye.copy()
-        rhs = c.copy()
+        d_fwd, fface, c, _ = loc.query(x)
+        wf = np.ones(n)
+        if min_cos > -1.0:
+            from .geometry import vertex_normals
+
+            cos = np.einsum("ij,ij->i", vertex_normals(x, faces), target.face_normals[fface])
+            wf[(cos <= min_cos) & (d_fwd > 1e-9)] = 0.0
+        a = sp.diags(wf)
+        rhs = wf[:, None] * c
         rnd = {"stiffness": lam, "w2t_max": float(d_fwd.max()), "w2t_mean": float(d_fwd.mean())}
         if coverage > 0:
-            sel, b, d_bwd = _coverage_rows(x, faces, tv, coverage_threshold)
+            sel, b, d_bwd = _coverage_rows(x, faces, tv, coverage_threshold,
+                                           target.vertex_normals, min_cos)
+            rnd.update(t2w_max=float(d_bwd.max()), t2w_mean=float(d_bwd.mean()))
+            if rnd["w2t_max"] <= tolerance and rnd["t2w_max"] <= tolerance:
+                info["rounds"].append(rnd)
+                break
             w = coverage * ratio
             a = a + w * (b.T @ b)
             rhs = rhs + w * (b.T @ tv[sel])
-            rnd.update(t2w_max=float(d_bwd.max()), t2w_mean=float(d_bwd.mean()))
-        if tolerance > 0 and it > 0 and rnd["w2t_max"] <= tolerance and \
-                rnd.get("t2w_max", 0.0) <= tolerance:
+        elif rnd["w2t_max"] <= tolerance:
+            info["rounds"].append(rnd)
             break
         if lam > 0:
             a = a + lam * k
-            rhs = rhs + lam * (k @ x if incremental else kx0)
+            rhs = rhs + lam * (k @ (x if incremental else x0))
         x = _spd_solve(a, rhs)
         info["rounds"].append(rnd)
     out = source.with_vertices(x)
+    info["flipped_faces"] = None
     if project:
         _, _, c, _ = loc.query(x)
         out = source.with_vertices(c)
         if smooth > 0:
             out = smooth_on_surface(out, target, iterations=int(smooth), locator=loc)
+        out, info["flipped_faces"] = untangle(out, target, loc)
     return (out, info) if return_info else out
 
 
-def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, **options
+def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
+                    max_edge: float | None = None, refine_rounds: int = 2,
+                    cover_threshold: float | None = 0.5, **options
                     ) -> tuple[Mesh, dict]:
     """Propagation step of method ``"shrinkwrap"``: fit ``source`` (the previous frame's wrap)
-    onto ``target``; see :func:`fit_surface`. Options are passed to :func:`fit_surface`."""
+    onto ``target``.
+
+    1. :func:`fit_surface` without projection (closest points both ways, membrane regularizer).
+    2. Edges stretched beyond ``max_edge`` are split (:func:`tissuecarto.remesh.subdivide_adaptive`;
+       the UV coordinates of existing UV vertices unchanged, new ones interpolated) and the
+       refined mesh gets ``refine_rounds`` more fitting rounds.
+    3. Projection onto the target and local untangling of flipped triangles.
+    4. Target vertices still farther than ``cover_threshold`` from the wrap get a wrap vertex
+       inserted at them (:func:`cover`), then untangling again with those vertices fixed.
+
+    Parameters
+    ----------
+    source : Mesh
+        The previous frame's result (or the keyframe), with its UV map.
+    target : Mesh
+        This frame's surface.
+    keyframe : Mesh, optional
+        Sets the default ``max_edge``: twice the keyframe's mean edge length.
+    max_edge : float, optional
+        Longest edge (µm) allowed before splitting; ``inf`` disables refinement.
+    refine_rounds : int
+        Fitting rounds after a refinement.
+    cover_threshold : float or None
+        See :func:`cover`; ``None`` skips the insertion.
+    **options
+        Passed to :func:`fit_surface` (``iterations``, ``stiffness``, ``coverage``, ...).
+
+    Returns
+    -------
+    (Mesh, dict)
+        The wrapped mesh and a report: fitting rounds, ``refined_vertices`` (vertices added),
+        ``inserted_vertices``, ``flipped_faces`` (left after untangling; 0 normally).
+    """
+    from .remesh import subdivide_adaptive
+
     loc = SurfaceLocator(target.vertices, target.faces)
-    out, info = fit_surface(source, target, locator=loc, return_info=True, **options)
-    flips = flipped_faces(out, target, loc)
-    info["flipped_faces"] = int(flips.sum())
-    return out, info
+    options.pop("return_info", None)
+    options.pop("project", None)
+    if max_edge is None:
+        ref = keyframe if keyframe is not None else source
+        e = ref.edges
+        max_edge = 2.0 * float(np.linalg.norm(ref.vertices[e[:, 0]] - ref.vertices[e[:, 1]],
+                                              axis=1).mean())
+    fit, info = fit_surface(source, target, locator=loc, return_info=True, project=False,
+                            **options)
+    refined = subdivide_adaptive(fit, max_edge) if np.isfinite(max_edge) else fit
+    info["refined_vertices"] = refined.n_vertices - fit.n_vertices
+    if refined.n_vertices > fit.n_vertices and refine_rounds > 0:
+        opts = dict(options)
+        opts["iterations"] = int(refine_rounds)
+        opts.setdefault("stiffness", 0.5)
+        fit, more = fit_surface(refined, target, locator=loc, return_info=True, project=False,
+                                **opts)
+        info["rounds"] += more["rounds"]
+    else:
+        fit = refined
+    _, _, c, _ = loc.query(fit.vertices)
+    fit, _ = untangle(fit.with_vertices(c), target, loc)
+    if cover_threshold is not None and np.isfinite(cover_threshold):
+        fit, inserted = cover(fit, target, threshold=cover_threshold)
+        info["inserted_vertices"] = len(inserted)
+        fit, info["flipped_faces"] = untangle(fit, target, loc, fixed=inserted)
+    else:
+        info["inserted_vertices"] = 0
+        info["flipped_faces"] = int(flipped_faces(fit, target, loc).sum())
+    return fit, info
