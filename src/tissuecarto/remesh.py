@@ -140,7 +140,7 @@ def _refine(mesh: Mesh, split3: np.ndarray, face_edges: np.ndarray, edges: np.nd
         for tt, u in zip(t, tu):
             emit(tt, u)
     faces = np.concatenate(out_f).astype(np.int64)
-    kw = dict(vertices=verts, faces=faces)
+    kw = {"vertices": verts, "faces": faces}
     if has_uv:
         kw.update(uv=uv, uv_faces=np.concatenate(out_uf).astype(np.int64))
     return mesh.replace(**kw)
@@ -222,7 +222,7 @@ def insert_vertices(mesh: Mesh, face_index: np.ndarray, barycentric: np.ndarray,
     a_, b_, c_ = corners[:, 0], corners[:, 1], corners[:, 2]
     faces = np.concatenate([f[keep], np.column_stack([a_, b_, new]),
                             np.column_stack([b_, c_, new]), np.column_stack([c_, a_, new])])
-    kw = dict(vertices=np.vstack([mesh.vertices, positions]), faces=faces)
+    kw = {"vertices": np.vstack([mesh.vertices, positions]), "faces": faces}
     if mesh.uv is not None:
         uf = mesh.uv_faces
         uc = uf[fi]
@@ -467,7 +467,7 @@ def make_delaunay(mesh: Mesh, max_passes: int = 20, min_dot: float = 0.5) -> Mes
             uc_, ud_ = uf[f1[sel], (s1[sel] + 2) % 3], uf[f2[sel], (s2[sel] + 2) % 3]
             uf[fa] = np.column_stack([uu1, ud_, uc_])
             uf[fb] = np.column_stack([ud_, uu2, uc_])
-    kw = dict(faces=f, vertices=v.copy())
+    kw = {"faces": f, "vertices": v.copy()}
     if uf is not None:
         kw["uv_faces"] = uf
     return mesh.replace(**kw)
