@@ -250,15 +250,21 @@ def _warn_flips(n_flipped: int, n_faces: int, what: str) -> None:
 # ----------------------------------------------------------------------------------------------
 
 def _laplacian(vertices: np.ndarray, faces: np.ndarray, weights: str) -> sp.csr_matrix:
-    """Negative semi-definite Laplacian: 'cotan', 'cotan+' (negative weights clamped, which
-    keeps Tutte's embedding guarantee) or 'uniform'."""
+    """Negative semi-definite Laplacian: 'cotan', 'intrinsic' (cotangent weights of the
+    intrinsic Delaunay triangulation: non-negative, same geometry), 'cotan+' (negative weights
+    clamped, which keeps Tutte's embedding guarantee but is less conformal) or 'uniform'."""
     if weights == "uniform":
         return uniform_laplacian(faces, len(vertices))
+    if weights == "intrinsic":
+        lap, _, _ = igl.intrinsic_delaunay_cotmatrix(np.asarray(vertices, dtype=np.float64),
+                                                    np.asarray(faces, dtype=np.int64))
+        return sp.csr_matrix(lap)
     lap = cotangent_laplacian(vertices, faces).tocoo()
     if weights == "cotan":
         return lap.tocsr()
     if weights != "cotan+":
-        raise ValueError(f"weights must be 'cotan', 'cotan+' or 'uniform', got {weights!r}")
+        raise ValueError(f"weights must be 'cotan', 'intrinsic', 'cotan+' or 'uniform', "
+                         f"got {weights!r}")
     off = lap.row != lap.col
     r, c, d = lap.row[off], lap.col[off], lap.data[off]
     mean = np.mean(np.abs(d)) if len(d) else 1.0
@@ -576,6 +582,59 @@ def _choose_puncture(v: np.ndarray, f: np.ndarray) -> int:
     return int(np.flatnonzero(good)[np.argmax(area[good])])
 
 
+def _pole_map(lap: sp.csr_matrix, v: np.ndarray, f: np.ndarray, pf: int) -> np.ndarray:
+    """Conformal map of the mesh minus face ``pf`` onto the plane, the face's centroid going to
+    infinity (Angenent, Haker et al. 1999/2000): solve ``L z = -(d/dx - i d/dy) delta_p``, whose
+    right-hand side is the complex derivative of the hat functions on the punctured face; then
+    inverse stereographic projection. Returns (n, 3) unit vectors, positively oriented."""
+    n = len(v)
+    a, b, c = v[f[pf]]
+    e1, e2 = b - a, c - a
+    x = e1 / np.linalg.norm(e1)
+    nrm = np.cross(e1, e2)
+    y = np.cross(nrm / np.linalg.norm(nrm), x)
+    q = np.array([[0.0, 0.0], [e1 @ x, 0.0], [e2 @ x, e2 @ y]])  # ccw local coordinates
+    area2 = q[1, 0] * q[2, 1]
+    opp = np.roll(q, -2, axis=0) - np.roll(q, -1, axis=0)  # q[k+2] - q[k+1]
+    grad = np.column_stack([-opp[:, 1], opp[:, 0]]) / area2  # hat-function gradients
+    rhs = np.zeros((n, 2))
+    rhs[f[pf], 0] = -grad[:, 0]
+    rhs[f[pf], 1] = grad[:, 1]  # -(gx - i gy): real and imaginary parts
+    # pin the vertex farthest from the puncture (the problem is defined up to a constant)
+    pin = int(np.argmax(np.linalg.norm(v - v[f[pf]].mean(axis=0), axis=1)))
+    keep = np.flatnonzero(np.arange(n) != pin)
+    z = np.zeros((n, 2))
+    z[keep] = _spd_solver(-lap[keep][:, keep])(-rhs[keep])
+    z -= z[pin]
+    z /= max(np.median(np.linalg.norm(z, axis=1)), 1e-300)
+    p = stereographic_to_sphere(z)
+    if np.sum(sphere_orientations(p, f)) < 0:  # the pole came out as a reflection: conjugate
+        z[:, 1] *= -1
+        p = stereographic_to_sphere(z)
+    return p
+
+
+def _triangle_map(lap: sp.csr_matrix, v: np.ndarray, f: np.ndarray, pf: int,
+                  areas: np.ndarray) -> np.ndarray:
+    """Map of the mesh minus face ``pf`` into the plane with the face's corners fixed on a
+    triangle of its shape (the rest inside: Tutte's theorem makes it an embedding for positive
+    weights), then inverse stereographic projection."""
+    i, j, k = f[pf]
+    # the punctured face's shape, clockwise in the plane so that the remaining faces are ccw
+    lij, lik = np.linalg.norm(v[j] - v[i]), np.linalg.norm(v[k] - v[i])
+    cos = np.dot(v[j] - v[i], v[k] - v[i]) / (lij * lik)
+    tri = np.array([[0.0, 0.0], [lij, 0.0], [lik * cos, -lik * np.sqrt(max(1 - cos ** 2, 0))]])
+    tri -= tri.mean(axis=0)
+    # scale: the cap beyond the triangle has the punctured face's share of the area
+    radius = np.sqrt(max(areas.sum() / areas[pf] - 1.0, 1.0))
+    tri *= radius / np.mean(np.linalg.norm(tri, axis=1))
+    z = _dirichlet(lap, np.array([i, j, k]), tri)
+    p = stereographic_to_sphere(z)
+    if np.sum(sphere_orientations(p, f)) < 0:
+        p[:, 2] *= -1
+    return p
+
+
 def map_to_sphere(mesh: Mesh, method: str = "conformal", center: bool = True,
                   correction_angle: float = 90.0) -> SphereMap:
     """Bijective spherical map of a closed genus-0 mesh.
@@ -607,33 +666,15 @@ def map_to_sphere(mesh: Mesh, method: str = "conformal", center: bool = True,
                          f"(Euler characteristic {chi})")
     if method not in ("conformal", "tutte"):
         raise ValueError(f"method must be 'conformal' or 'tutte', got {method!r}")
-    weights = "cotan" if method == "conformal" else "uniform"
+    weights = "intrinsic" if method == "conformal" else "uniform"
     lap = _laplacian(v, f, weights)
     areas = mesh.face_areas
     pf = _choose_puncture(v, f)
     i, j, k = f[pf]
-    # the punctured face's shape, clockwise in the plane so that the remaining faces are ccw
-    lij, lik = np.linalg.norm(v[j] - v[i]), np.linalg.norm(v[k] - v[i])
-    cos = np.dot(v[j] - v[i], v[k] - v[i]) / (lij * lik)
-    tri = np.array([[0.0, 0.0], [lij, 0.0], [lik * cos, -lik * np.sqrt(max(1 - cos ** 2, 0))]])
-    tri -= tri.mean(axis=0)
-    # scale: the cap beyond the triangle has the punctured face's share of the area
-    radius = np.sqrt(max(areas.sum() / areas[pf] - 1.0, 1.0))
-    tri *= radius / np.mean(np.linalg.norm(tri, axis=1))
-    fixed = np.array([i, j, k])
-
-    def solve_plane(lp):
-        z = _dirichlet(lp, fixed, tri)
-        return z, signed_areas_2d(z, np.delete(f, pf, axis=0))
-
-    z, s = solve_plane(lap)
-    if weights == "cotan" and np.any(s <= 0):
-        lap = _laplacian(v, f, "cotan+")
-        z, s = solve_plane(lap)
-    p = stereographic_to_sphere(z)
-    # orientation: faces must come out ccw seen from outside
-    if np.sum(sphere_orientations(p, f)) < 0:
-        p[:, 2] *= -1  # (cannot happen for a consistently oriented mesh; kept as a guard)
+    if method == "conformal":
+        p = _pole_map(lap, v, f, pf)
+    else:
+        p = _triangle_map(lap, v, f, pf, areas)
     p, _ = center_sphere(p, f, weights=areas)
     # correction around the puncture: re-solve in the stereographic plane seen from its antipode
     if correction_angle > 0:
@@ -647,7 +688,7 @@ def map_to_sphere(mesh: Mesh, method: str = "conformal", center: bool = True,
         if len(fixed2) >= 3 and free.any():
             p2 = stereographic_to_sphere(_dirichlet(lap, fixed2, w[fixed2])) @ rot
             bad2 = np.count_nonzero(sphere_orientations(p2, f) <= 0)
-            if bad2 and weights == "cotan":
+            if bad2 and weights != "uniform":
                 lap_pos = _laplacian(v, f, "cotan+")
                 p3 = stereographic_to_sphere(_dirichlet(lap_pos, fixed2, w[fixed2])) @ rot
                 bad3 = np.count_nonzero(sphere_orientations(p3, f) <= 0)
