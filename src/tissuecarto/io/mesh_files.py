@@ -44,7 +44,7 @@ def _read_meshio(path: Path) -> Mesh:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             m = meshio.read(path)
-    except Exception as exc:  # meshio raises many kinds; all mean "cannot read"
+    except Exception as exc:  # noqa: BLE001 - meshio raises many kinds; all mean "cannot read"
         raise MeshFormatError(f"cannot read mesh ({type(exc).__name__}: {exc})", path) from None
     pts = np.asarray(m.points, dtype=np.float64)
     if pts.ndim != 2 or len(pts) == 0:
@@ -105,7 +105,7 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike) -> Path:
     m = meshio.Mesh(out.vertices, [("triangle", out.faces)], point_data=point_data)
     try:
         fmt = meshio._helpers._filetypes_from_path(path)[0]
-    except Exception:
+    except Exception:  # noqa: BLE001 - meshio's private helper raises KeyError or ReadError
         raise MeshFormatError("unknown mesh file extension", path) from None
     with atomic_path(path) as tmp:
         meshio.write(tmp, m, file_format=fmt)

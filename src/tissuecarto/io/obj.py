@@ -12,6 +12,8 @@ lines; ``o g s usemtl mtllib l p vp`` and other statements are skipped.
 from __future__ import annotations
 
 import os
+import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +22,7 @@ from ..errors import MeshFormatError
 from ..mesh import Mesh
 from .atomic import atomic_path
 
-__all__ = ["read_obj", "write_obj", "parse_obj_bytes"]
+__all__ = ["parse_obj_bytes", "read_obj", "write_obj"]
 
 _SPACE, _NL, _SLASH = 32, 10, 47
 _SKIP_KEYWORDS = {b"o", b"g", b"s", b"usemtl", b"mtllib", b"l", b"p", b"vp", b"cstype", b"deg",
@@ -77,143 +79,255 @@ def parse_obj_bytes(data: bytes, name: str = "", path: object = "<bytes>") -> Me
 
 
 # ------------------------------------------------------------------ fast path
+try:  # exact (correctly rounded) and about twice as fast as numpy's text parsing
+    from fastnumbers import try_array as _try_array
+except ImportError:  # pragma: no cover - fastnumbers is a core dependency
+    _try_array = None
+
+_WS_TABLE = bytes.maketrans(b"\r\t\v\f", b"    ")
+_FLOAT_CHARS = b"0123456789.+-eE \n"
+_INT_CHARS = b"0123456789-/ \n"
+_MAX_RUNS = 100_000  # separate runs of lines of one kind joined before parsing
+_MAX_OTHER = 10_000  # header/material lines checked one by one
+_ELEMENT_WORDS = {b"v", b"vt", b"vn", b"f"}
+
+
 def _parse_fast(data: bytes):
+    """Vectorized parser for well-formed files; raises :class:`_Fallback` when unsure.
+
+    Lines are classified by their first bytes; the lines of each element kind are cut out as
+    one block (contiguous runs joined), checked in one pass by its *skeleton* (what is left
+    when the number characters are deleted, which for canonical files is a fixed pattern per
+    line) or else token by token, and parsed by one call.
+    """
     if len(data) == 0:
         raise _Fallback
+    if b"\r" in data or b"\t" in data or b"\v" in data or b"\f" in data:
+        data = data.translate(_WS_TABLE)
+    if not data.endswith(b"\n"):
+        data = data + b"\n"
     b = np.frombuffer(data, dtype=np.uint8)
-    if b[-1] != _NL:
-        b = np.concatenate([b, np.array([_NL], np.uint8)])
-    else:
-        b = b.copy()
-    b[(b == 13) | (b == 9)] = _SPACE  # CR and tabs are whitespace
     nl = np.flatnonzero(b == _NL)
-    starts = np.concatenate([[0], nl[:-1] + 1])
-    lengths = nl - starts  # without the newline
+    starts = np.empty_like(nl)
+    starts[0] = 0
+    starts[1:] = nl[:-1] + 1
+    lengths = nl - starts
+    last = len(b) - 1
     c0 = b[starts]
-    c1 = np.where(lengths > 1, b[np.minimum(starts + 1, len(b) - 1)], _NL)
-    c2 = np.where(lengths > 2, b[np.minimum(starts + 2, len(b) - 1)], _NL)
+    c1 = np.where(lengths > 1, b[np.minimum(starts + 1, last)], _NL)
+    c2 = np.where(lengths > 2, b[np.minimum(starts + 2, last)], _NL)
     kind = np.full(len(starts), _OTHER, dtype=np.int8)
-    blank_or_space = (c1 == _SPACE) | (c1 == _NL)
+    sp1 = (c1 == _SPACE) | (c1 == _NL)
     kind[lengths == 0] = _EMPTY
-    kind[(c0 == ord("#"))] = _SKIP
-    kind[(c0 == ord("v")) & (c1 == _SPACE)] = _V
-    kind[(c0 == ord("v")) & (c1 == ord("t")) & (c2 == _SPACE)] = _VT
-    kind[(c0 == ord("v")) & (c1 == ord("n")) & (c2 == _SPACE)] = _VN
-    kind[(c0 == ord("f")) & (c1 == _SPACE)] = _F
+    kind[c0 == ord("#")] = _SKIP
     for ch in b"ogslp":
-        kind[(c0 == ch) & blank_or_space] = _SKIP
-    kind[(c0 == ord("u")) | (c0 == ord("m"))] = _OTHER  # usemtl/mtllib: checked below
+        kind[(c0 == ch) & sp1] = _SKIP
+    isv = c0 == ord("v")
+    kind[isv & (c1 == _SPACE)] = _V
+    kind[isv & (c1 == ord("t")) & (c2 == _SPACE)] = _VT
+    kind[isv & (c1 == ord("n")) & (c2 == _SPACE)] = _VN
+    kind[(c0 == ord("f")) & (c1 == _SPACE)] = _F
     other = np.flatnonzero(kind == _OTHER)
-    if len(other) > 64:
+    if len(other) > _MAX_OTHER:
         raise _Fallback
-    for i in other.tolist():  # at most a few header lines
-        word = bytes(b[starts[i]:nl[i]]).split(maxsplit=1)
-        if word and word[0] in _SKIP_KEYWORDS:
-            kind[i] = _SKIP
-        else:
-            raise _Fallback
-    if not np.any(kind == _F) and not np.any(kind == _V):
-        raise _Fallback
-    byte_kind = np.repeat(kind, lengths + 1)
-    # blank the keyword characters so that only numbers (and slashes) remain
-    for k, width in ((_V, 1), (_VT, 2), (_VN, 2), (_F, 1)):
-        s = starts[kind == k]
-        for off in range(width):
-            b[s + off] = _SPACE
-    v = _numbers(b, byte_kind, kind, _V, (3, 4, 6, 7))
-    vt = _numbers(b, byte_kind, kind, _VT, (1, 2, 3))
-    vn = _numbers(b, byte_kind, kind, _VN, (3,))
-    v = v[:, :3]
-    vt = vt[:, :2] if vt.shape[1] >= 2 else np.column_stack([vt[:, 0], np.zeros(len(vt))])
-    fv, ft, fn = _faces(b, byte_kind, kind, len(v), len(vt), len(vn))
+    for i in other.tolist():  # header, material and group lines: few
+        _check_other_line(data[starts[i]:nl[i]])
+    lines = {k: np.flatnonzero(kind == k) for k in (_V, _VT, _VN, _F)}
+    if len(lines[_V]) == 0:
+        raise _Fallback  # no vertices: the line parser reports it
+    v = _float_block(_block(data, starts, nl, lines[_V]), b"v", (3, 4, 6, 7))[:, :3]
+    vt = np.zeros((0, 2))
+    if len(lines[_VT]):
+        vt = _float_block(_block(data, starts, nl, lines[_VT]), b"vt", (1, 2, 3))
+        vt = np.column_stack([vt[:, 0], np.zeros(len(vt))]) if vt.shape[1] == 1 else vt[:, :2]
+    vn = np.zeros((0, 3))
+    if len(lines[_VN]):
+        vn = _float_block(_block(data, starts, nl, lines[_VN]), b"vn", (3,))
+    face_lines = lines[_F]
+    if len(face_lines) == 0:
+        return v, vt, vn, np.zeros((0, 3), np.int64), None, None
+
+    def before(k: int) -> np.ndarray:
+        """Elements of kind k defined before each face line (for relative indices)."""
+        return np.cumsum(kind == k)[face_lines]
+
+    fv, ft, fn = _face_block(_block(data, starts, nl, face_lines), before,
+                             len(v), len(vt), len(vn))
     return v, vt, vn, fv, ft, fn
 
 
-def _token_counts(sel: np.ndarray, line_ends: np.ndarray) -> np.ndarray:
-    """Tokens per line of a byte selection whose lines end at ``line_ends`` (newline index)."""
-    ws = (sel == _SPACE) | (sel == _NL)
-    tok_start = ~ws & np.concatenate([[True], ws[:-1]])
-    cum = np.cumsum(tok_start)
-    at_end = cum[line_ends]
-    return np.diff(np.concatenate([[0], at_end]))
+def _check_other_line(line: bytes) -> None:
+    """A line that is not an element must be blank, a comment or a skipped statement."""
+    words = line.split(maxsplit=1)
+    if not words or words[0].startswith(b"#"):
+        return
+    w = words[0]
+    if w in _ELEMENT_WORDS or not (w in _SKIP_KEYWORDS or w.isalpha()):
+        raise _Fallback  # malformed element line or unknown text: the line parser decides
 
 
-def _numbers(b, byte_kind, kind, k, allowed_cols) -> np.ndarray:
-    n_lines = int(np.count_nonzero(kind == k))
-    if n_lines == 0:
-        return np.zeros((0, 3 if k != _VT else 2))
-    sel = b[byte_kind == k]
-    ends = np.flatnonzero(sel == _NL)
-    counts = _token_counts(sel, ends)
-    cols = int(counts[0])
-    if cols not in allowed_cols or np.any(counts != cols):
+def _block(data: bytes, starts, nl, idx) -> tuple[bytes, int]:
+    """The given lines (sorted indices, one kind), each ending with a newline, and their count."""
+    brk = np.flatnonzero(np.diff(idx) != 1)
+    first = np.concatenate([idx[:1], idx[brk + 1]])
+    final = np.concatenate([idx[brk], idx[-1:]])
+    s, e = starts[first], nl[final] + 1
+    if len(s) == 1:
+        return data[int(s[0]):int(e[0])], len(idx)
+    if len(s) > _MAX_RUNS:
         raise _Fallback
-    try:
-        vals = np.fromstring(sel.tobytes(), dtype=np.float64, sep=" ")
-    except ValueError:
-        raise _Fallback from None
-    if vals.size != n_lines * cols:
-        raise _Fallback
-    return vals.reshape(n_lines, cols)
+    mv = memoryview(data)
+    return b"".join([mv[a:z] for a, z in zip(s.tolist(), e.tolist())]), len(idx)
 
 
-def _faces(b, byte_kind, kind, nv, nvt, nvn):
-    face_lines = np.flatnonzero(kind == _F)
-    if len(face_lines) == 0:
-        return np.zeros((0, 3), np.int64), None, None
-    sel = b[byte_kind == _F]
-    ends = np.flatnonzero(sel == _NL)
-    corners = _token_counts(sel, ends)
-    if np.any(corners < 3):
+_KEYWORD_BLANK = bytes.maketrans(b"vtnf/", b"     ")
+_F_BLANK = bytes.maketrans(b"f", b" ")
+_DIGITS_F = b"0123456789.+-eE"
+_DIGITS_I = b"0123456789-"
+
+
+def _tokens_per_line(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Token ends and tokens per line of a block of whole lines (keywords blanked)."""
+    sep = (a <= _SPACE).view(np.int8)
+    edges = np.flatnonzero(np.diff(sep, prepend=np.int8(1))) # alternating starts and ends
+    tok_s, tok_e = edges[0::2], edges[1::2]
+    line_end = np.flatnonzero(a == _NL)
+    return tok_e, np.diff(np.searchsorted(tok_s, line_end), prepend=0)
+
+
+def _keyword_only_at_line_starts(blk: bytes, key: bytes, n_lines: int) -> bool:
+    return all(blk.count(bytes([ch])) == n_lines * key.count(bytes([ch])) for ch in set(key))
+
+
+def _float_block(block: tuple[bytes, int], key: bytes, allowed_cols) -> np.ndarray:
+    blk, n = block
+    cols = len(blk[:blk.find(b"\n")].split()) - 1
+    if cols not in allowed_cols:
         raise _Fallback
-    is_slash = sel == _SLASH
-    slashes = np.diff(np.concatenate([[0], np.cumsum(is_slash)[ends]]))
-    dbl = is_slash & np.concatenate([is_slash[1:], [False]])
-    doubles = np.diff(np.concatenate([[0], np.cumsum(dbl)[ends]]))
-    per = slashes[0] // corners[0]
-    if per not in (0, 1, 2) or np.any(slashes != per * corners):
+    # the characters left when the number characters are deleted: for canonical files a fixed
+    # pattern per line; one pass in C checks the character set and the layout together
+    if blk.translate(None, _DIGITS_F) != (key + b" " * cols + b"\n") * n:
+        if blk.translate(None, _FLOAT_CHARS + key) or not _keyword_only_at_line_starts(blk, key, n):
+            raise _Fallback  # nan, inf, inline comments, odd characters: the line parser decides
+        _, per_line = _tokens_per_line(np.frombuffer(blk.translate(_KEYWORD_BLANK), np.uint8))
+        if np.any(per_line != cols):
+            raise _Fallback
+    vals = _parse_floats(blk.translate(_KEYWORD_BLANK))
+    if vals.size != n * cols:
         raise _Fallback
-    has_double = doubles[0] > 0
-    if has_double and (per != 2 or np.any(doubles != corners)):
+    return vals.reshape(n, cols)
+
+
+def _parse_floats(text: bytes) -> np.ndarray:
+    if _try_array is not None:
+        try:
+            return _try_array(text.split(), dtype=np.float64)
+        except (ValueError, TypeError, OverflowError):
+            raise _Fallback from None
+    with warnings.catch_warnings():  # pragma: no cover - without fastnumbers
+        warnings.simplefilter("error")
+        try:
+            return np.fromstring(text, dtype=np.float64, sep=" ")
+        except (ValueError, DeprecationWarning):
+            raise _Fallback from None
+
+
+def _is_digit(x: np.ndarray) -> np.ndarray:
+    return (x - np.uint8(48)) < 10
+
+
+def _face_block(block: tuple[bytes, int], before, nv: int, nvt: int, nvn: int):
+    blk, n = block
+    first = blk[:blk.find(b"\n")].split(None, 2)
+    if len(first) < 2:
         raise _Fallback
-    if not has_double and np.any(doubles != 0):
+    per = first[1].count(b"/")
+    double = b"//" in first[1]
+    if per > 2 or (double and per != 2):
         raise _Fallback
-    fields = {0: 1, 1: 2, 2: 2 if has_double else 3}[int(per)]
-    sel = sel.copy()
-    sel[is_slash] = _SPACE
-    try:
-        vals = np.fromstring(sel.tobytes(), dtype=np.int64, sep=" ")
-    except ValueError:
-        raise _Fallback from None
-    total = int(corners.sum())
+    c = b" " + b"/" * per
+    if blk.translate(None, _DIGITS_I) == (b"f" + c * 3 + b"\n") * n:  # triangles, canonical
+        corners = None
+        if per and (b" /" in blk or b"/ " in blk or b"/\n" in blk):
+            raise _Fallback  # an empty index field
+        if double:
+            if blk.count(b"//") != 3 * n:
+                raise _Fallback
+        elif b"//" in blk:
+            raise _Fallback
+    else:
+        corners = _general_face_layout(blk, n, per, double)
+    flat = blk.translate(_KEYWORD_BLANK)
+    if b"-" in blk:  # relative indices: a minus only at the start of a field, before a digit
+        a = np.frombuffer(flat, dtype=np.uint8)
+        minus = np.flatnonzero(a == 45)
+        if not np.all((a[minus - 1] == _SPACE) & _is_digit(a[minus + 1])):
+            raise _Fallback
+    fields = 1 + per - int(double)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            vals = np.fromstring(flat, dtype=np.int64, sep=" ")
+        except (ValueError, DeprecationWarning):
+            raise _Fallback from None
+    total = 3 * n if corners is None else int(corners.sum())
     if vals.size != total * fields:
         raise _Fallback
     vals = vals.reshape(total, fields)
-    # counts of each element kind defined before every face line, for negative indices
-    before = {kk: np.cumsum(kind == kk)[face_lines] for kk in (_V, _VT, _VN)}
-    line_of_corner = np.repeat(np.arange(len(face_lines)), corners)
+    if np.any(vals == 0):
+        raise _Fallback
+    line_of_corner = None
 
-    def resolve(col, kk, n):
+    def resolve(col, k, count):
+        nonlocal line_of_corner
         raw = vals[:, col]
-        if np.any(raw == 0):
-            raise _Fallback
-        nb = before[kk][line_of_corner]
-        idx = np.where(raw > 0, raw - 1, nb + raw)
-        if np.any(idx < 0) or np.any(idx >= n):
+        idx = raw - 1
+        if raw.min() < 0:
+            if line_of_corner is None:
+                line_of_corner = (np.repeat(np.arange(n), 3) if corners is None
+                                  else np.repeat(np.arange(n), corners))
+            idx = np.where(raw > 0, raw - 1, before(k)[line_of_corner] + raw)
+        if idx.min() < 0 or idx.max() >= count:
             raise _Fallback
         return idx
 
     vi = resolve(0, _V, nv)
     ti = ni = None
-    if fields == 2 and not has_double:
+    if per == 1 or (per == 2 and not double):
         ti = resolve(1, _VT, nvt)
-    elif fields == 2:
-        ni = resolve(1, _VN, nvn)
-    elif fields == 3:
-        ti = resolve(1, _VT, nvt)
-        ni = resolve(2, _VN, nvn)
+    if per == 2:
+        ni = resolve(fields - 1, _VN, nvn)
+    if corners is None:
+        return vi.reshape(-1, 3), (None if ti is None else ti.reshape(-1, 3)), \
+            (None if ni is None else ni.reshape(-1, 3))
     tri = _fan(corners)
     return vi[tri], (None if ti is None else ti[tri]), (None if ni is None else ni[tri])
+
+
+def _general_face_layout(blk: bytes, n: int, per: int, double: bool) -> np.ndarray:
+    """Corners per line of a face block with polygons or irregular spacing (validated)."""
+    if blk.translate(None, _INT_CHARS + b"f") or blk.count(b"f") != n:
+        raise _Fallback
+    a = np.frombuffer(blk.translate(_F_BLANK), dtype=np.uint8)
+    tok_e, corners = _tokens_per_line(a)
+    if np.any(corners < 3):
+        raise _Fallback
+    orig = np.frombuffer(blk, dtype=np.uint8)
+    sl = np.flatnonzero(orig == _SLASH)
+    if np.any(np.diff(np.searchsorted(sl, tok_e), prepend=0) != per):  # slashes per corner
+        raise _Fallback
+    if per:
+        nxt = orig[sl + 1]
+        if double:
+            if not np.array_equal(sl[0::2] + 1, sl[1::2]):
+                raise _Fallback
+            after = orig[sl[1::2] + 1]
+            ok = _is_digit(orig[sl[0::2] - 1]) & (_is_digit(after) | (after == 45))
+        else:
+            ok = _is_digit(orig[sl - 1]) & (_is_digit(nxt) | (nxt == 45))
+        if not np.all(ok):
+            raise _Fallback
+    return corners
 
 
 def _fan(corners: np.ndarray) -> np.ndarray:
@@ -229,38 +343,51 @@ def _fan(corners: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ line parser
+_FLOAT_RE = re.compile(rb"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_INT_RE = re.compile(rb"[+-]?[0-9]+")
+_NONFINITE_RE = re.compile(rb"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
+
+
 def _parse_lines(data: bytes, path):
-    """Careful line-by-line parser: same result as the fast path, precise errors."""
+    """Careful line-by-line parser: same result as the fast path, precise errors.
+
+    Numbers follow the usual decimal grammar (``1``, ``-1.5``, ``.5``, ``1e-3``); ``nan`` and
+    ``inf`` are recognized only to be reported. Text after ``#`` is a comment.
+    """
     if len(data.strip()) == 0:
         raise MeshFormatError("file is empty", path)
     v, vt, vn = [], [], []
     corners_v, corners_t, corners_n, counts, face_lineno = [], [], [], [], []
     for lineno, raw in enumerate(data.split(b"\n"), start=1):
-        line = raw.replace(b"\r", b" ").replace(b"\t", b" ").strip()
-        if not line or line.startswith(b"#"):
+        line = raw.split(b"#", 1)[0].translate(_WS_TABLE).strip()
+        if not line:
             continue
         parts = line.split()
         key = parts[0]
         if key in (b"v", b"vt", b"vn"):
-            try:
-                nums = [float(x) for x in parts[1:]]
-            except ValueError:
-                raise MeshFormatError(f"non-numeric coordinate in {key.decode()!r} line", path,
-                                      lineno) from None
-            need = {b"v": 3, b"vt": 1, b"vn": 3}[key]
-            if len(nums) < need:
+            name = key.decode()
+            for tok in parts[1:]:
+                if _NONFINITE_RE.fullmatch(tok):
+                    raise MeshFormatError(f"NaN or infinite value in {name!r} line", path, lineno)
+                if not _FLOAT_RE.fullmatch(tok):
+                    raise MeshFormatError(
+                        f"non-numeric coordinate {tok.decode(errors='replace')!r} in {name!r} "
+                        f"line", path, lineno)
+            nums = [float(x) for x in parts[1:]]
+            need, most = {b"v": (3, 7), b"vt": (1, 3), b"vn": (3, 3)}[key]
+            if not need <= len(nums) <= most or (key == b"v" and len(nums) == 5):
                 raise MeshFormatError(
-                    f"{key.decode()!r} line has {len(nums)} numbers, needs at least {need}",
-                    path, lineno)
+                    f"{name!r} line has {len(nums)} numbers, expected "
+                    + ("3, 4, 6 or 7" if key == b"v" else f"{need}" if need == most
+                       else f"{need} to {most}"), path, lineno)
             if not all(np.isfinite(nums)):
-                raise MeshFormatError(f"NaN or infinite value in {key.decode()!r} line", path,
-                                      lineno)
+                raise MeshFormatError(f"NaN or infinite value in {name!r} line", path, lineno)
             if key == b"v":
                 v.append(nums[:3])
             elif key == b"vt":
                 vt.append((nums + [0.0])[:2])
             else:
-                vn.append(nums[:3])
+                vn.append(nums)
         elif key == b"f":
             toks = parts[1:]
             if len(toks) < 3:
@@ -268,35 +395,36 @@ def _parse_lines(data: bytes, path):
                                       lineno)
             for tok in toks:
                 fields = tok.split(b"/")
-                if len(fields) > 3 or fields[0] == b"":
-                    raise MeshFormatError(f"malformed face corner {tok.decode(errors='replace')!r}",
-                                          path, lineno)
-                try:
-                    ids = [int(x) if x else None for x in fields]
-                except ValueError:
+                if len(fields) > 3 or fields[0] == b"" or not all(
+                        f == b"" or _INT_RE.fullmatch(f) for f in fields) or (
+                        len(fields) == 3 and fields[1] == b"" and fields[2] == b"") or (
+                        len(fields) == 2 and fields[1] == b""):
                     raise MeshFormatError(
-                        f"non-integer index in face corner {tok.decode(errors='replace')!r}",
-                        path, lineno) from None
+                        f"malformed face corner {tok.decode(errors='replace')!r}", path, lineno)
+                ids = [int(x) if x else None for x in fields]
+                if len(fields) == 3 and fields[2] == b"":
+                    raise MeshFormatError(
+                        f"malformed face corner {tok.decode(errors='replace')!r}", path, lineno)
                 ids += [None] * (3 - len(ids))
-                for slot, (idx, n, store) in enumerate(
-                        zip(ids, (len(v), len(vt), len(vn)), (corners_v, corners_t, corners_n))):
+                for idx, n, store in zip(ids, (len(v), len(vt), len(vn)),
+                                         (corners_v, corners_t, corners_n)):
                     if idx is None:
                         store.append(None)
                         continue
                     if idx == 0:
                         raise MeshFormatError("index 0 in face (OBJ indices start at 1)", path,
                                               lineno)
-                    store.append(idx - 1 if idx > 0 else n + idx)
                     if idx < 0 and n + idx < 0:
                         raise MeshFormatError(f"relative index {idx} before the first element",
                                               path, lineno)
+                    store.append(idx - 1 if idx > 0 else n + idx)
             counts.append(len(toks))
             face_lineno.append(lineno)
         elif key in _SKIP_KEYWORDS or key.isalpha():
-            continue  # unknown statements are skipped like the standard asks
+            continue  # other statements (groups, materials, curves) are skipped
         else:
-            raise MeshFormatError(f"unrecognized line starting with {key.decode(errors='replace')!r}",
-                                  path, lineno)
+            raise MeshFormatError(
+                f"unrecognized line starting with {key.decode(errors='replace')!r}", path, lineno)
     if not v:
         raise MeshFormatError("no vertices ('v' lines) in file", path)
     nv, nvt, nvn = len(v), len(vt), len(vn)
@@ -308,9 +436,9 @@ def _parse_lines(data: bytes, path):
         if not any(present):
             return None
         if not all(present):
-            k = present.index(False)
-            raise MeshFormatError(f"some faces have {what} indices and others do not", path,
-                                  int(line_of_corner[k]))
+            k = present.index(not present[0])
+            raise MeshFormatError(f"some face corners have {what} indices and others do not",
+                                  path, int(line_of_corner[k]))
         arr = np.array(store, dtype=np.int64)
         bad = np.flatnonzero((arr < 0) | (arr >= n))
         if len(bad):
@@ -322,14 +450,14 @@ def _parse_lines(data: bytes, path):
     vi = column(corners_v, nv, "vertex")
     ti = column(corners_t, nvt, "texture")
     ni = column(corners_n, nvn, "normal")
+    va = np.array(v, float)
+    vta = np.array(vt, float).reshape(-1, 2)
+    vna = np.array(vn, float).reshape(-1, 3)
     if vi is None:
-        fv = np.zeros((0, 3), np.int64)
-        return np.array(v, float), np.array(vt, float).reshape(-1, 2), \
-            np.array(vn, float).reshape(-1, 3), fv, None, None
+        return va, vta, vna, np.zeros((0, 3), np.int64), None, None
     tri = _fan(counts_a)
-    return (np.array(v, float), np.array(vt, float).reshape(-1, 2),
-            np.array(vn, float).reshape(-1, 3), vi[tri],
-            None if ti is None else ti[tri], None if ni is None else ni[tri])
+    return (va, vta, vna, vi[tri], None if ti is None else ti[tri],
+            None if ni is None else ni[tri])
 
 
 def _validate(v, vt, vn, fv, ft, fn, data, path):
@@ -343,26 +471,65 @@ def _validate(v, vt, vn, fv, ft, fn, data, path):
 
 
 # ------------------------------------------------------------------ writer
-def _fmt_rows(prefix: str, arr: np.ndarray, fmt: str) -> str:
+def _fmt_rows(prefix: str, arr: np.ndarray, fmt: str) -> bytes:
     if len(arr) == 0:
-        return ""
+        return b""
     cols = arr.shape[1]
     row = prefix + (" " + fmt) * cols + "\n"
-    return (row * len(arr)) % tuple(arr.ravel().tolist())
+    return ((row * len(arr)) % tuple(arr.ravel().tolist())).encode("ascii")
+
+
+def _int_rows(prefix: bytes, cols: np.ndarray, seps: list[bytes]) -> bytes:
+    """Format rows of positive integers without Python work per number.
+
+    ``cols`` (r, k) int64 >= 0; ``seps`` the k separators written before each number (the
+    first follows ``prefix``); every row ends with a newline. Digits go into a fixed-width byte
+    matrix whose unused (leading) positions are 0 bytes, which are dropped at the end.
+    """
+    r, k = cols.shape
+    if r == 0:
+        return b""
+    width = max(len(str(int(cols.max()))), 1)
+    pw = 10 ** np.arange(width - 1, -1, -1, dtype=np.int64)
+    digits = ((cols[:, :, None] // pw) % 10).astype(np.uint8) + np.uint8(48)
+    digits[(cols[:, :, None] < pw) & (pw > 1)] = 0  # leading zeros (a lone 0 stays)
+    seg = [np.frombuffer(prefix + seps[0], np.uint8)]
+    pieces = [np.broadcast_to(seg[0], (r, len(seg[0])))]
+    for j in range(k):  # columns of a row: a handful
+        if j:
+            s = np.frombuffer(seps[j], np.uint8)
+            pieces.append(np.broadcast_to(s, (r, len(s))))
+        pieces.append(digits[:, j])
+    pieces.append(np.full((r, 1), _NL, np.uint8))
+    mat = np.concatenate(pieces, axis=1).ravel()
+    return mat[mat != 0].tobytes()
 
 
 def write_obj(mesh: Mesh, path: str | os.PathLike, precision: int = 17) -> Path:
     """Write a mesh to OBJ (1-based indices, counter-clockwise faces, as Blender expects).
 
-    Coordinates are written with ``precision`` significant digits; the default 17 makes a
-    read-back give bit-identical float64 arrays. UVs are written as ``vt``, file normals as
-    ``vn``. The write is atomic.
+    Parameters
+    ----------
+    mesh : Mesh
+        Vertices are written as ``v``, the UV map as ``vt`` (with seams: faces index their own
+        UV vertices, ``f v/vt``), file normals as ``vn`` (``f v//vn`` or ``f v/vt/vn``).
+    path : path-like
+        Output file; written atomically (temporary file, then rename).
+    precision : int
+        Significant digits of coordinates; the default 17 makes a read-back give
+        bit-identical float64 arrays.
+
+    Returns
+    -------
+    Path
     """
     path = Path(path)
     fmt = f"%.{int(precision)}g"
-    parts = [f"# tissuecarto OBJ: {mesh.n_vertices} vertices, {mesh.n_faces} faces\n"]
+    parts = [f"# tissuecarto OBJ: {mesh.n_vertices} vertices, {mesh.n_faces} faces\n"
+             .encode("ascii")]
     if mesh.name:
-        parts.append(f"o {mesh.name}\n")
+        name = "".join(ch if ch.isascii() and ch.isprintable() else "_" for ch in mesh.name)
+        parts.append(f"o {name}\n".encode("ascii"))
     parts.append(_fmt_rows("v", mesh.vertices, fmt))
     if mesh.uv is not None:
         parts.append(_fmt_rows("vt", mesh.uv, fmt))
@@ -371,23 +538,15 @@ def write_obj(mesh: Mesh, path: str | os.PathLike, precision: int = 17) -> Path:
     f = mesh.faces + 1
     if mesh.uv is not None and mesh.normals is not None:
         cols = np.stack([f, mesh.uv_faces + 1, mesh.normal_faces + 1], axis=2).reshape(-1, 9)
-        parts.append(_fmt_rows_corner(cols, "%d/%d/%d"))
+        parts.append(_int_rows(b"f", cols, [b" ", b"/", b"/"] * 3))
     elif mesh.uv is not None:
         cols = np.stack([f, mesh.uv_faces + 1], axis=2).reshape(-1, 6)
-        parts.append(_fmt_rows_corner(cols, "%d/%d"))
+        parts.append(_int_rows(b"f", cols, [b" ", b"/"] * 3))
     elif mesh.normals is not None:
         cols = np.stack([f, mesh.normal_faces + 1], axis=2).reshape(-1, 6)
-        parts.append(_fmt_rows_corner(cols, "%d//%d"))
+        parts.append(_int_rows(b"f", cols, [b" ", b"//"] * 3))
     else:
-        parts.append(_fmt_rows("f", f, "%d"))
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", encoding="ascii", newline="\n") as fh:
-            fh.writelines(parts)
+        parts.append(_int_rows(b"f", f, [b" "] * 3))
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.writelines(parts)
     return path
-
-
-def _fmt_rows_corner(cols: np.ndarray, corner: str) -> str:
-    if len(cols) == 0:
-        return ""
-    row = "f " + " ".join([corner] * 3) + "\n"
-    return (row * len(cols)) % tuple(cols.ravel().tolist())
