@@ -48,8 +48,10 @@ def demo_volume(mesh, voxel_size=DEMO_VOXEL_SIZE, sigma: float = DEMO_SHELL_SIGM
     """Render :func:`demo_pattern` in a Gaussian shell around a mesh.
 
     The intensity at a voxel centre x is ``demo_pattern(x) * exp(-d(x)^2 / (2 sigma^2))`` with
-    d the distance to the surface (µm), computed exactly (AABB tree) in a band of 4 sigma
-    around the surface and taken as infinite outside it.
+    d the distance to the surface along the normal of the nearest vertex, ``|(x - v) . n_v|``
+    (µm), evaluated in a band of about 3 sigma around the surface (zero outside). The nearest
+    vertex comes from a Euclidean feature transform of the voxelized vertices, so the whole
+    rendering is a few vectorized passes over the volume.
 
     Parameters
     ----------
@@ -69,24 +71,26 @@ def demo_volume(mesh, voxel_size=DEMO_VOXEL_SIZE, sigma: float = DEMO_SHELL_SIGM
     """
     from scipy import ndimage
 
-    from .geometry import SurfaceLocator
     from .io.volumes import Volume
 
     vs = np.asarray(voxel_size, dtype=np.float64)
     origin = mesh.vertices.min(axis=0) - pad
-    shape = np.ceil((mesh.vertices.max(axis=0) + pad - origin) / vs).astype(np.int64) + 1
-    # coarse band: voxels near a vertex (EDT of the voxelized vertices), then exact distances
-    hit = np.zeros(shape, dtype=bool)
-    idx = np.clip(np.rint((mesh.vertices - origin) / vs).astype(np.int64), 0, shape - 1)
-    hit[tuple(idx.T)] = True
+    shape = tuple(int(s) for s in np.ceil((mesh.vertices.max(axis=0) + pad - origin) / vs) + 1)
+    vid = np.full(shape, -1, dtype=np.int64)
+    idx = np.clip(np.rint((mesh.vertices - origin) / vs).astype(np.int64), 0,
+                  np.asarray(shape) - 1)
+    vid[tuple(idx.T)] = np.arange(mesh.n_vertices)
+    dist, nearest = ndimage.distance_transform_edt(vid < 0, sampling=vs, return_indices=True)
     edge = float(np.sqrt(np.median(mesh.face_areas) * 4 / np.sqrt(3)))  # typical edge, µm
-    near = ndimage.distance_transform_edt(~hit, sampling=vs) <= 4 * sigma + edge
-    band = np.flatnonzero(near.ravel())
-    centres = np.column_stack(np.unravel_index(band, tuple(shape))) * vs + origin
-    dist = SurfaceLocator(mesh.vertices, mesh.faces).distance(centres)
+    band = np.flatnonzero(dist.ravel() <= 3 * sigma + edge)
+    del dist
+    nv = vid[tuple(n.ravel()[band] for n in nearest)]
+    del nearest
+    centres = np.column_stack(np.unravel_index(band, shape)) * vs + origin
+    d = np.einsum("pd,pd->p", centres - mesh.vertices[nv], mesh.vertex_normals[nv])
     data = np.zeros(int(np.prod(shape)), dtype=np.float32)
-    data[band] = (demo_pattern(centres) * np.exp(-0.5 * (dist / sigma) ** 2)).astype(np.float32)
-    return Volume(data.reshape(tuple(shape)), voxel_size=tuple(vs), origin=tuple(origin),
+    data[band] = (demo_pattern(centres) * np.exp(-0.5 * (d / sigma) ** 2)).astype(np.float32)
+    return Volume(data.reshape(shape), voxel_size=tuple(vs), origin=tuple(origin),
                   name="synthetic_midgut_01", metadata={"pattern": "tissuecarto.demo.demo_pattern",
                                                         "shell_sigma_um": sigma})
 
