@@ -1,0 +1,93 @@
+"""``tissuecarto info MESH``: counts, topology and UV-map diagnostics of a mesh file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "info",
+        help="print vertices, faces, UV map, seams, genus, boundaries and flips of a mesh",
+        description="Read a mesh file (OBJ, PLY, STL, OFF, VTK, ...) and print its size, "
+                    "topology (connected components, Euler characteristic, genus, boundary "
+                    "loops, manifoldness) and, if it has a UV map, its UV vertices, islands, "
+                    "seam edges and flipped UV triangles.",
+    )
+    p.add_argument("mesh", metavar="MESH", help="mesh file")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    p.set_defaults(func=_run)
+
+
+def mesh_info(mesh) -> dict:
+    """Diagnostics of a mesh as a dict of plain Python values (see ``tissuecarto info``)."""
+    from ..uv import flipped_triangles, uv_islands
+
+    loops = mesh.boundary_loops()
+    ncomp = int(mesh.connected_components().max() + 1) if mesh.n_vertices else 0
+    info = {
+        "name": mesh.name,
+        "vertices": mesh.n_vertices,
+        "faces": mesh.n_faces,
+        "components": ncomp,
+        "euler_characteristic": mesh.euler_characteristic(),
+        "genus": mesh.genus(),
+        "boundary_loops": len(loops),
+        "boundary_loop_lengths": [len(lp) for lp in loops],
+        "manifold": bool(mesh.is_manifold()),
+        "closed": bool(mesh.is_closed()),
+        "area_um2": float(mesh.area),
+        "bounding_box_um": [mesh.vertices.min(axis=0).tolist(),
+                            mesh.vertices.max(axis=0).tolist()] if mesh.n_vertices else None,
+        "file_normals": mesh.normals is not None,
+        "uv": mesh.uv is not None,
+    }
+    if mesh.uv is not None:
+        flipped = flipped_triangles(mesh)
+        info.update({
+            "uv_vertices": len(mesh.uv),
+            "uv_islands": int(uv_islands(mesh).max() + 1) if mesh.n_faces else 0,
+            "seam_edges": len(mesh.seam_edges()) if mesh.n_faces else 0,
+            "flipped_uv_triangles": int(flipped.sum()),
+            "uv_range": [mesh.uv.min(axis=0).tolist(), mesh.uv.max(axis=0).tolist()],
+        })
+    return info
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ..io import read_mesh
+
+    mesh = read_mesh(args.mesh)
+    info = mesh_info(mesh)
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    lines = [
+        f"mesh            {args.mesh}",
+        f"vertices        {info['vertices']}",
+        f"faces           {info['faces']}",
+        f"components      {info['components']}",
+        f"euler char.     {info['euler_characteristic']}",
+        f"genus           {info['genus']}",
+        f"boundary loops  {info['boundary_loops']}"
+        + (f" (lengths {', '.join(map(str, info['boundary_loop_lengths'][:8]))}"
+           + (", ..." if info["boundary_loops"] > 8 else "") + ")" if info["boundary_loops"]
+           else ""),
+        f"manifold        {'yes' if info['manifold'] else 'no'}",
+        f"area            {info['area_um2']:.6g} um^2",
+        f"file normals    {'yes' if info['file_normals'] else 'no'}",
+    ]
+    if info["uv"]:
+        (u0, v0), (u1, v1) = info["uv_range"]
+        lines += [
+            f"UV vertices     {info['uv_vertices']}",
+            f"UV islands      {info['uv_islands']}",
+            f"seam edges      {info['seam_edges']}",
+            f"flipped UV tris {info['flipped_uv_triangles']}",
+            f"UV range        u [{u0:.4g}, {u1:.4g}], v [{v0:.4g}, {v1:.4g}]",
+        ]
+    else:
+        lines.append("UV map          none")
+    print("\n".join(lines))
+    return 0
