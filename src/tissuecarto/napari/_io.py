@@ -154,6 +154,7 @@ def read_tiff_layers(path: str | os.PathLike) -> list[LayerData]:
               "metadata": {"tissuecarto": {**_json_safe(meta), "kind": kind}}}
     if data.shape[0] > 1:
         kwargs["channel_axis"] = 0
+        kwargs["name"] = [f"{name} c{c}" for c in range(data.shape[0])]
         return [(data, kwargs, "image")]
     return [(data[0], kwargs, "image")]
 
@@ -231,6 +232,8 @@ def movie_run_layers(run: MovieRun | str | os.PathLike, field: str = "uv checker
             if vol.shape[1] == 1:
                 kwargs.pop("channel_axis")
                 vol = vol[:, 0]
+            else:
+                kwargs["name"] = [f"volume c{c}" for c in range(vol.shape[1])]
             layers.append((vol, kwargs, "image"))
     if field == "fidelity" and targets is None:
         targets = [run.target(i) for i in range(run.n_frames)]
@@ -246,6 +249,7 @@ def movie_run_layers(run: MovieRun | str | os.PathLike, field: str = "uv checker
         proj = run.projections
         if proj.shape[1] > 1:
             kwargs["channel_axis"] = 1
+            kwargs["name"] = [f"projection c{c}" for c in range(proj.shape[1])]
         else:
             proj = proj[:, 0]
         layers.append((proj, kwargs, "image"))
@@ -329,5 +333,5 @@ def write_image(path: str, data: Any, meta: dict) -> list[str]:
         md["offsets"] = " ".join(f"{float(o):g}" for o in info["offsets"])
     with atomic_path(path) as tmp:
         tifffile.imwrite(tmp, arr, imagej=True, metadata=md,
-                         resolution=(1.0 / float(scale[-2]), 1.0 / float(scale[-1])))
+                         resolution=(1.0 / float(scale[-1]), 1.0 / float(scale[-2])))  # (x, y)
     return [str(path)]

@@ -4,13 +4,12 @@ Both widgets are magicgui containers taking the viewer. Work (reading a run, com
 colouring field, registering, wrapping, projecting) runs in a napari thread worker, so the GUI
 stays responsive; the results are added as layers when the worker returns, on the GUI thread.
 ``widget.busy`` tells whether a worker is running, ``widget.last_error`` holds the last
-failure (also shown in the widget's status line and as a napari notification).
+failure (also shown in the widget's status line and, by napari, as a notification).
 """
 
 from __future__ import annotations
 
 import inspect
-import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -28,6 +27,7 @@ from magicgui.widgets import (
     SpinBox,
 )
 
+from ..errors import TissuecartoError
 from ..mesh import Mesh
 from ._io import field_values, movie_run_layers, surface_layer_data
 from ._layers import FIELDS, checkerboard_texture, layer_to_meshes, meshes_to_surface
@@ -48,6 +48,29 @@ def _add_layer_data(viewer, layer_data: Sequence[tuple]) -> list:
         out = getattr(viewer, f"add_{kind}")(data, **kwargs)
         added.extend(out if isinstance(out, list) else [out])
     return added
+
+
+class StepFailed(TissuecartoError):
+    """A step failed in its worker thread with a RuntimeError (re-raised as this, since
+    superqt's workers treat RuntimeError as an aborted thread and emit no signal)."""
+
+
+def _guard(work: Callable) -> Callable:
+    """Wrap a worker function (plain or generator) so that a RuntimeError becomes StepFailed."""
+    if inspect.isgeneratorfunction(work):
+        def gen():
+            try:
+                return (yield from work())
+            except RuntimeError as exc:
+                raise StepFailed(f"{type(exc).__name__}: {exc}") from exc
+        return gen
+
+    def plain():
+        try:
+            return work()
+        except RuntimeError as exc:
+            raise StepFailed(f"{type(exc).__name__}: {exc}") from exc
+    return plain
 
 
 class _WorkerMixin:
@@ -75,7 +98,7 @@ class _WorkerMixin:
         self._progress.value = 0
         self._progress.visible = True
         self._status.value = f"{label}…"
-        worker = create_worker(work, _start_thread=False)
+        worker = create_worker(_guard(work), _start_thread=False, _ignore_errors=True)
 
         def yielded(v):
             if isinstance(v, (int, np.integer)):
@@ -83,22 +106,16 @@ class _WorkerMixin:
 
         def returned(result):
             try:
-                on_done(result)
-                self.last_result = result
                 self._status.value = f"{label}: done"
+                on_done(result)  # may say more in the status line
+                self.last_result = result
             except Exception as exc:  # noqa: BLE001  adding layers failed: report, never crash the GUI
                 errored(exc)
 
         def errored(exc):
             self.last_error = exc
             msg = f"{label} failed: {type(exc).__name__}: {exc}"
-            self._status.value = msg
-            try:
-                from napari.utils.notifications import show_error
-
-                show_error(msg)
-            except Exception:  # noqa: BLE001  notification is best effort
-                traceback.print_exception(exc)
+            self._status.value = msg  # napari's worker also relays it as a notification
 
         def finished():
             self._progress.visible = False
@@ -172,6 +189,7 @@ class MovieRunWidget(Container, _WorkerMixin):
         self.surface_layer = next(ly for ly in added if type(ly).__name__ == "Surface")
         self._viewer.dims.axis_labels = AXIS_LABELS[-self._viewer.dims.ndim:]
         self._viewer.dims.set_current_step(0, 0)
+        self._viewer.dims.ndisplay = 3  # a surface movie is seen whole in 3D
         self._status.value = f"{run.n_frames} frames from {run.path}"
 
     def recolor(self, field: str | None = None):
@@ -392,8 +410,8 @@ class StepWidget(Container, _WorkerMixin):
             field = "uv checkerboard" if mesh.has_uv else "none"
             _add_layer_data(self._viewer, [surface_layer_data(
                 [mesh], field, name=f"{src_layer.name} registered")])
-            res = report.get("residual", report.get("error"))
-            self._status.value = ("registered" + (f", residual {float(res):.3g} µm"
+            res = report.get("residual_mean")
+            self._status.value = ("registered" + (f", mean residual {float(res):.3g} µm"
                                                   if isinstance(res, (int, float)) else ""))
 
         return self._start(work, done, total=1, label="register")
@@ -462,6 +480,7 @@ class StepWidget(Container, _WorkerMixin):
                                                    "offsets": list(offsets)}}}
             if data.shape[1] > 1:
                 kwargs["channel_axis"] = 1
+                kwargs["name"] = [f"{kwargs['name']} c{c}" for c in range(data.shape[1])]
             else:
                 data = data[:, 0]
             if n == 1:
