@@ -50,13 +50,13 @@ out = {}
 for key in sorted({k.rsplit('_', 1)[0] for k in data.files}):
     src, tgt, scale = data[key + '_src'], data[key + '_tgt'], bool(data[key + '_scale'][0])
     np.random.seed(0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     T0, _ = reg.align_by_centroid_and_intertia(src, tgt, scale=scale, shear=False,
                                                choose_minimal_rotation=False)
     T, _, _ = reg.icp(src, tgt, initial=T0, threshold=1e-4, max_iterations=100,
                       include_scaling=scale, n_samples=1000)
     out[key + '_T'] = T
-    out[key + '_seconds'] = np.array([time.perf_counter() - t0])
+    out[key + '_seconds'] = np.array([time.perf_counter() - t0, time.process_time() - c0])
 np.savez(sys.argv[2], **out)
 """
 
@@ -69,7 +69,10 @@ def load_frames(data: Path) -> list:
 
 
 def run_reference(ref_python: str, cases: dict[str, tuple[np.ndarray, np.ndarray, bool]]):
-    """Run the reference on ``{key: (source, target, scale)}``; returns {key: (T, seconds)}."""
+    """Run the reference on ``{key: (source, target, scale)}``.
+
+    Returns ``{key: (T, wall seconds, CPU seconds)}``.
+    """
     with tempfile.TemporaryDirectory() as tmp:
         inp, outp = os.path.join(tmp, "in.npz"), os.path.join(tmp, "out.npz")
         arrays = {}
@@ -81,7 +84,7 @@ def run_reference(ref_python: str, cases: dict[str, tuple[np.ndarray, np.ndarray
         Path(script).write_text(REFERENCE_SCRIPT)
         subprocess.run([ref_python, script, inp, outp], check=True)
         with np.load(outp) as res:
-            return {k: (res[k + "_T"], float(res[k + "_seconds"][0])) for k in cases}
+            return {k: (res[k + "_T"], *map(float, res[k + "_seconds"])) for k in cases}
 
 
 def transformed_copy(mesh, seed: int, scale: bool):
@@ -157,16 +160,17 @@ def main(argv=None) -> int:
             if ref:
                 Tr = ref[key][0]
                 d_r = loc.distance(src @ Tr[:3, :3].T + Tr[:3, 3])
-                row += [d_r.mean(), np.percentile(d_r, 95)]
+                row += [d_r.mean(), np.percentile(d_r, 95), np.cbrt(np.linalg.det(Tr[:3, :3]))]
             rows.append(row)
         rows = np.array(rows)
-        print(f"  scale={scale}")
+        print(f"  scale={scale}" + ("" if scale else "  (the reference's include_scaling=False "
+                                     "still rescales by the ratio of point-set norms)"))
         print(f"  {'pair':>8s}{'ours mean':>11s}{'ours p95':>10s}" +
-              (f"{'ref mean':>10s}{'ref p95':>10s}{'ratio':>8s}" if ref else ""))
+              (f"{'ref mean':>10s}{'ref p95':>10s}{'ratio':>8s}{'ref scale':>11s}" if ref else ""))
         for i, r in enumerate(rows):
             s = f"  {f'{i + 1}->{i + 2}':>8s}{r[0]:11.4f}{r[1]:10.4f}"
             if ref:
-                s += f"{r[2]:10.4f}{r[3]:10.4f}{r[0] / r[2]:8.3f}"
+                s += f"{r[2]:10.4f}{r[3]:10.4f}{r[0] / r[2]:8.3f}{r[4]:11.5f}"
             print(s)
         med = np.median(rows, axis=0)
         s = f"  {'median':>8s}{med[0]:11.4f}{med[1]:10.4f}"
@@ -181,24 +185,30 @@ def main(argv=None) -> int:
                    ("frame 1 -> 2, rigid", frames[0], frames[1], False),
                    ("frame 1 -> rotated copy (seed 7)", frames[0],
                     transformed_copy(frames[0], 7, True)[0], True)]
+    print("  (wall time, and CPU time of the process, which a busy machine inflates less; "
+          "fresh meshes each run, so cached normals/areas are recomputed)")
     ref_cases = {}
     for j, (name, a, b, sc) in enumerate(speed_cases):
-        ts = []
+        ts, cs = [], []
         for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            register(a, b, scale=sc, residual=None)
+            a2, b2 = a.replace(), b.replace()  # new Mesh objects: no cached properties
+            t0, c0 = time.perf_counter(), time.process_time()
+            register(a2, b2, scale=sc, residual=None)
             ts.append(time.perf_counter() - t0)
+            cs.append(time.process_time() - c0)
         print(f"  ours  {name:36s} {a.n_vertices}->{b.n_vertices} vertices: "
-              f"median {np.median(ts) * 1e3:7.1f} ms (min {min(ts) * 1e3:.1f})")
+              f"wall median {np.median(ts) * 1e3:7.1f} ms (min {min(ts) * 1e3:6.1f})   "
+              f"CPU median {np.median(cs) * 1e3:7.1f} ms")
         for r in range(args.repeats):
             ref_cases[f"s{j}r{r}"] = (a.vertices, b.vertices, sc)
-        speed_cases[j] = (name, np.median(ts))
+        speed_cases[j] = (name, np.median(ts), np.median(cs))
     if use_ref:
         ref = run_reference(args.ref_python, ref_cases)
-        for j, (name, ours_t) in enumerate(speed_cases):
+        for j, (name, ours_t, ours_c) in enumerate(speed_cases):
             ts = [ref[f"s{j}r{r}"][1] for r in range(args.repeats)]
-            print(f"  ref   {name:36s} median {np.median(ts) * 1e3:7.1f} ms   "
-                  f"ref/ours {np.median(ts) / ours_t:5.1f}x")
+            cs = [ref[f"s{j}r{r}"][2] for r in range(args.repeats)]
+            print(f"  ref   {name:36s} wall median {np.median(ts) * 1e3:7.1f} ms   CPU median "
+                  f"{np.median(cs) * 1e3:7.1f} ms   ref/ours (CPU) {np.median(cs) / ours_c:5.1f}x")
     return 0
 
 

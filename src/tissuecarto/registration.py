@@ -255,7 +255,11 @@ def _inertia_candidates(lam_s, Vs, lam_t, Vt, degenerate_tol: float, order_tol: 
         kind = "distinct"
         Qs = _SIGN_FLIPS
         if choose == "best" and gaps.min() < order_tol:
-            Qs = _SIGNED_PERMUTATIONS
+            # axes whose moments are close may swap places: allow the signed permutations
+            # that only exchange axes within such a cluster
+            cluster = np.concatenate([[0], np.cumsum(gaps >= order_tol)])
+            same = cluster[:, None] == cluster[None, :]
+            Qs = np.array([Q for Q in _SIGNED_PERMUTATIONS if np.all(same | (Q == 0))])
         cands = [Vt @ Q @ Vs.T for Q in Qs]
     return np.array(cands), kind
 
@@ -371,7 +375,7 @@ def align_by_inertia(source_pts: np.ndarray, target_pts: np.ndarray, scale: bool
             return np.minimum(d1, cap_t).mean() + np.minimum(d2, cap_s).mean() * to_t
 
         coarse = np.array([score(T, 128, 1.0) for T in transforms])  # a few dozen candidates
-        finalists = np.argsort(coarse, kind="stable")[:3]
+        finalists = np.argsort(coarse, kind="stable")[:2]
         fine = np.array([score(transforms[i], n_samples, 0.0) for i in finalists])
         best = int(finalists[int(np.argmin(fine))])
         scores = {"coarse": coarse, "finalists": finalists, "fine": fine}
@@ -647,10 +651,18 @@ def icp(source_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarray | No
 
 
 # ---------------------------------------------------------------------------------- meshes
-def _vertex_areas(mesh: Mesh) -> np.ndarray:
-    """(n,) one third of the area of the faces around each vertex (barycentric cells)."""
-    a = np.repeat(mesh.face_areas / 3.0, 3)
-    return np.bincount(mesh.faces.ravel(), weights=a, minlength=mesh.n_vertices)
+def _vertex_areas_normals(mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) barycentric vertex areas in µm² and (n, 3) area-weighted unit vertex normals."""
+    v, f = mesh.vertices, mesh.faces
+    a = v[f[:, 0]]
+    cr = np.cross(v[f[:, 1]] - a, v[f[:, 2]] - a)  # length = twice the face area
+    idx = f.ravel()
+    n = mesh.n_vertices
+    area = np.bincount(idx, weights=np.repeat(np.linalg.norm(cr, axis=1) / 6.0, 3), minlength=n)
+    normals = np.stack([np.bincount(idx, weights=np.repeat(cr[:, k], 3), minlength=n)
+                        for k in range(3)], axis=1)
+    ln = np.linalg.norm(normals, axis=1, keepdims=True)
+    return area, np.divide(normals, ln, out=np.zeros_like(normals), where=ln > 0)
 
 
 def register(source_mesh: Mesh, target_mesh: Mesh, scale: bool = True, shear: bool = False,
@@ -702,17 +714,18 @@ def register(source_mesh: Mesh, target_mesh: Mesh, scale: bool = True, shear: bo
     vt = _points(target_mesh.vertices, f"target mesh {target_mesh.name or ''}".strip())
     tree_t = cKDTree(vt)
     info = None
+    ws = wt = normals = None
+    if target_mesh.n_faces and (point_to_plane or (prealign and initial is None)):
+        wt, normals = _vertex_areas_normals(target_mesh)
     if initial is not None:
         T = _matrix(initial)
     elif prealign:
-        ws = _vertex_areas(source_mesh) if source_mesh.n_faces else None
-        wt = _vertex_areas(target_mesh) if target_mesh.n_faces else None
+        ws = _vertex_areas_normals(source_mesh)[0] if source_mesh.n_faces else None
         T, info = align_by_inertia(vs, vt, scale=scale, shear=shear, choose=choose,
                                    source_weights=ws, target_weights=wt, seed=seed,
                                    return_info=True, _trees=(cKDTree(vs), tree_t))
     else:
         T = np.eye(4)
-    normals = target_mesh.vertex_normals if (point_to_plane and target_mesh.n_faces) else None
     T, rep = icp(vs, vt, initial=T, scale=scale, shear=shear, max_iterations=max_iterations,
                  tolerance=tolerance, n_samples=n_samples, point_to_plane=point_to_plane,
                  trim=trim, seed=seed, target_normals=normals, target_tree=tree_t)
