@@ -181,10 +181,11 @@ def _wrap(x: np.ndarray) -> np.ndarray:
 def _seamed_map(mesh: Mesh, u: np.ndarray, v: np.ndarray, radial: np.ndarray) -> Mesh:
     """Build a UV map with a seam from per-vertex azimuth u in [0, 1) and v.
 
-    A face crossing the branch cut u = 0 ~ 1 keeps the side with more of its corners; the
-    other corners get UV vertices shifted by one period (shared among the crossing faces) and
-    clamped onto the map edge (u = 1 or u = 0), so the seam vertices lie exactly on the edges
-    of [0, 1]² and only the seam faces are distorted. Faces winding around the axis (the poles
+    The faces crossing the branch cut u = 0 ~ 1 are put on its high side: their corners on
+    the low side get UV vertices shifted by one period (shared among the crossing faces) and
+    clamped onto the map edge u = 1, so the seam vertices lie exactly on the edge of
+    [0, 1]², only the seam faces are distorted, and the seam is the lower rim of the strip of
+    crossing faces (a simple path where that strip is a simple band). Faces winding around the axis (the poles
     of a closed surface) get a private UV vertex for their corner nearest the axis, placed at
     the mean azimuth of the other two corners.
     """
@@ -205,16 +206,10 @@ def _seamed_map(mesh: Mesh, u: np.ndarray, v: np.ndarray, radial: np.ndarray) ->
         uc[wf, a_], uc[wf, b_], uc[wf, p] = ua, ub, 0.5 * (ua + ub)
         is_pole[wf, p] = True
     uc -= np.floor(uc.min(axis=1, keepdims=True))  # lowest corner in [0, 1)
-    over = (uc >= 1.0) & ~is_pole
-    n_over = over.sum(axis=1)
-    n_under = ((uc < 1.0) & ~is_pole).sum(axis=1)
-    down = n_over > n_under  # most corners beyond the cut: move the face down one period
-    uc[down] -= 1.0
-    shift = np.rint(uc - fu).astype(np.int64)  # -1, 0 or +1 for ordinary corners
+    shift = np.rint(uc - fu).astype(np.int64)  # 0, or 1 beyond the cut
     shift[is_pole] = 0
-    uv_u = np.where(is_pole, uc, fu + shift)
-    uv_u = np.where(shift > 0, 1.0, np.where(shift < 0, 0.0, uv_u))
-    key = f + n * (shift + 1)
+    uv_u = np.where(is_pole, np.minimum(uc, 1.0), np.where(shift > 0, 1.0, fu))
+    key = f + n * shift
     key[is_pole] = 3 * n + np.flatnonzero(is_pole.ravel())
     uniq, inv = np.unique(key.ravel(), return_inverse=True)
     uv = np.empty((len(uniq), 2))
