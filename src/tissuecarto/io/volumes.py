@@ -286,9 +286,10 @@ def _read_tiff(path: Path, time):
         elif tif.is_imagej:
             meta["format"] = "imagej-tiff"
             vs = _imagej_voxel_size(tif, path)
-        if "Q" in axes or "I" in axes:
-            # tifffile labels axes it cannot name as Q/I; fall back to the caller's axes
-            axes_out = None if len(axes) != 3 else "ZYX"
+        if meta["format"] == "tiff" or "Q" in axes or "I" in axes:
+            # only ImageJ and OME metadata name the axes; tifffile's guesses for other files
+            # (S for a short first axis, Q for unknown ones) are not trusted
+            axes_out = "ZYX" if len(series.shape) == 3 else None
         else:
             axes_out = axes.replace("S", "C")
         meta["file_axes"] = series.axes

@@ -1,0 +1,77 @@
+"""Tests of tissuecarto.io.outputs.write_projection: ImageJ hyperstacks and the JSON sidecar."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import tifffile
+
+import tissuecarto
+from tissuecarto.io.outputs import projection_paths, uv_pixel_size, write_projection
+from tissuecarto.projection import Projection
+
+
+def _projection(channels=2, layers=3, n=16, offsets=(-1.0, 0.0, 1.0)):
+    rng = np.random.default_rng(0)
+    data = rng.random((channels, layers, n, n)).astype(np.float32)
+    i, j = np.mgrid[0:n, 0:n].astype(np.float32)
+    positions = np.stack([0.5 * j, 0.25 * (n - 1 - i), np.full_like(i, 3.0)])
+    normals = np.stack([np.zeros_like(i), np.zeros_like(i), np.ones_like(i)])
+    mask = np.ones((n, n), bool)
+    mask[:2] = False
+    for a in (data, positions, normals):
+        a[..., ~mask] = np.nan
+    return Projection(data=data, positions=positions, normals=normals, mask=mask,
+                      offsets=np.asarray(offsets, float), voxel_size=(1.0, 0.5, 0.5), order=1,
+                      params={"mesh": "m", "grid": n, "arr": np.arange(2)})
+
+
+def test_hyperstack_axes_calibration_and_labels(tmp_path):
+    proj = _projection()
+    paths = write_projection(proj, tmp_path / "sub" / "frame_0001")
+    assert paths == projection_paths(tmp_path / "sub" / "frame_0001")
+    with tifffile.TiffFile(paths["projection"]) as tif:
+        assert tif.is_imagej
+        series = tif.series[0]
+        assert series.axes == "ZCYX" and series.shape == (3, 2, 16, 16)
+        data = series.asarray()
+        ij = tif.imagej_metadata
+        assert ij["slices"] == 3 and ij["channels"] == 2 and ij["unit"] == "um"
+        assert ij["spacing"] == pytest.approx(1.0)
+        assert ij["Labels"][0] == "offset -1 um, channel 0"
+        assert json.loads(ij["Info"])["normal_offsets_um"] == [-1.0, 0.0, 1.0]
+        xres = tif.pages[0].tags["XResolution"].value
+        yres = tif.pages[0].tags["YResolution"].value
+        assert xres[1] / xres[0] == pytest.approx(0.5)  # median µm per pixel along columns
+        assert yres[1] / yres[0] == pytest.approx(0.25)
+    np.testing.assert_array_equal(data, np.moveaxis(proj.data, 1, 0))
+    pos = tifffile.imread(paths["positions"])
+    np.testing.assert_array_equal(pos, proj.positions)
+    np.testing.assert_array_equal(tifffile.imread(paths["normals"]), proj.normals)
+    side = json.loads(paths["json"].read_text())
+    assert side["tissuecarto_version"] == tissuecarto.__version__
+    assert side["normal_offsets_um"] == [-1.0, 0.0, 1.0]
+    assert side["voxel_size_um_zyx"] == [1.0, 0.5, 0.5]
+    assert side["shape"] == {"channels": 2, "layers": 3, "grid": 16}
+    assert side["params"]["arr"] == [0, 1]
+    assert side["covered_pixels"] == 14 * 16
+    # atomic writes leave no temporary files behind
+    assert sorted(p.name for p in (tmp_path / "sub").iterdir()) == sorted(
+        p.name for p in paths.values())
+
+
+def test_uneven_offsets_single_channel(tmp_path):
+    proj = _projection(channels=1, layers=3, offsets=(-3.0, 0.0, 1.0))
+    paths = write_projection(proj, tmp_path / "p", extra={"cmd": "x"})
+    with tifffile.TiffFile(paths["projection"]) as tif:
+        assert tif.series[0].shape == (3, 16, 16)  # ImageJ drops a channel axis of one
+    side = json.loads(paths["json"].read_text())
+    assert side["layer_spacing_um"] is None and side["extra"] == {"cmd": "x"}
+
+
+def test_uv_pixel_size_ignores_nan():
+    p = _projection().positions
+    assert uv_pixel_size(p) == pytest.approx((0.25, 0.5))
+    assert uv_pixel_size(np.full((3, 4, 4), np.nan)) == (1.0, 1.0)
