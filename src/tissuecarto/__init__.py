@@ -11,11 +11,22 @@ from .projection import (FlippedUVWarning, Projection, image_to_vertex_field, pr
                          rasterize_uv, vertex_field_to_image)
 from .registration import (RegistrationError, RegistrationWarning, align_by_inertia, icp,
                            procrustes, register)
+from .segmentation import (Segmentation, SegmentationError, TopologyWarning,
+                           mesh_from_segmentation, movie_limits, normalize_movie, segment_frame,
+                           segment_movie)
 from .uv import (cylindrical_uv, flipped_triangles, make_uv, planar_uv, repair_uv,
                  spherical_uv, uv_islands, uv_mask)
 
 __all__ = [
     "__version__",
+    "Segmentation",
+    "SegmentationError",
+    "TopologyWarning",
+    "mesh_from_segmentation",
+    "movie_limits",
+    "normalize_movie",
+    "segment_frame",
+    "segment_movie",
     "ConfigError",
     "Mesh",
     "MeshFormatError",
