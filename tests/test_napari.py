@@ -43,10 +43,10 @@ from tissuecarto.napari import (
 from tissuecarto.uv import cylindrical_uv
 
 ROOT = Path(__file__).resolve().parents[1]
-VOXEL = (3.0, 2.5, 2.5)
-SHIFT = np.array([0.0, 5.0, 0.0])  # µm per frame, = 2 voxels along y
+VOXEL = (4.0, 3.0, 3.0)
+SHIFT = np.array([0.0, 6.0, 0.0])  # µm per frame, = 2 voxels along y
 N_FRAMES = 3
-GRID = 64
+GRID = 48
 OFFSETS = (-2.5, 0.0, 2.5)
 
 
@@ -170,7 +170,7 @@ def run_folder(tmp_path_factory, keyframe):
     out = tmp_path_factory.mktemp("run")
     src = out.parent / (out.name + "_inputs")
     src.mkdir()
-    shape = (60, 124, 66)
+    shape = (42, 104, 56)
     base = _shell_volume(keyframe, shape, VOXEL)
     frames = []
     wrapped = []
@@ -184,7 +184,7 @@ def run_folder(tmp_path_factory, keyframe):
         vol = np.roll(base, 2 * i, axis=1)
         tifffile.imwrite(src / f"image_{t}.tif", vol, imagej=True, metadata={"axes": "ZYX"})
         # (C=1, L=3, G, G): any content with known values, here slices of the volume
-        proj = np.stack([vol[20 + 5 * k, :GRID, :GRID] for k in range(3)])[None]
+        proj = np.stack([vol[15 + 5 * k, :GRID, :GRID] for k in range(3)])[None]
         proj = np.concatenate([proj, 2 * proj])  # two channels
         (out / "projections").mkdir(exist_ok=True)
         _write_projection(out / "projections" / f"frame_{t:04d}", proj, OFFSETS)
@@ -361,11 +361,43 @@ def test_projection_tiff_reader_and_writer_keep_calibration(tmp_path, run_folder
 
 
 # ---------------------------------------------------------------------------- widgets
+def _check_screenshot(viewer, qtbot):
+    """The 3D canvas shows the checkerboard surface inside the volume: not blank."""
+    for ly in viewer.layers:
+        if ly.name.startswith("projection"):
+            ly.visible = False
+    viewer.layers["volume"].colormap = "magenta"
+    assert viewer.dims.ndisplay == 3
+    viewer.camera.angles = (10, -30, 60)
+    viewer.reset_view()
+    viewer.dims.set_current_step(0, 1)
+    qtbot.wait(100)
+    img = viewer.screenshot(canvas_only=True, flash=False)
+    assert img.ndim == 3 and img.shape[2] == 4
+    background = img[0, 0, :3].astype(int)
+    differs = np.any(np.abs(img[..., :3].astype(int) - background) > 30, axis=2)
+    assert differs.mean() > 0.05  # the surface covers part of the canvas
+    on = img[..., :3].astype(int)[differs]
+    assert np.ptp(on.mean(axis=1)) > 80  # light and dark squares of the checkerboard
+    if os.environ.get("TISSUECARTO_UPDATE_SCREENSHOT"):
+        from skimage.io import imsave
+        from skimage.transform import rescale
+
+        full = viewer.screenshot(canvas_only=False, flash=False)
+        small = rescale(full[..., :3], 0.75, channel_axis=2, anti_aliasing=True)
+        (ROOT / "docs").mkdir(exist_ok=True)
+        imsave(ROOT / "docs" / "napari.png", (small * 255).astype(np.uint8),
+               check_contrast=False)
+    for ly in viewer.layers:
+        ly.visible = True
+
+
 def test_open_run_widget_adds_layers_that_follow_the_slider(viewer, qtbot_, run_folder):
-    from tissuecarto.napari import MovieRunWidget
+    from tissuecarto.napari import MovieRunWidget, StepWidget
 
     w = MovieRunWidget(viewer)
     viewer.window.add_dock_widget(w, name="Open movie run")
+    viewer.window.add_dock_widget(StepWidget(viewer), name="Run a step")
     w.open_run(run_folder["path"])
     _wait(qtbot_, w)
     names = [ly.name for ly in viewer.layers]
@@ -384,6 +416,7 @@ def test_open_run_widget_adds_layers_that_follow_the_slider(viewer, qtbot_, run_
         np.testing.assert_allclose(surf._view_vertices, run_folder["wrapped"][t].vertices[
             key.uv_to_vertex()], atol=1e-5)
         assert len(surf._view_faces) == key.n_faces
+    _check_screenshot(viewer, qtbot_)
     # recolour by a field: the layer values are the field of each frame
     w.recolor("uv u")
     _wait(qtbot_, w)
@@ -411,7 +444,7 @@ def two_layers(viewer, keyframe):
     return keyframe, targets
 
 
-def test_wrap_step_equals_the_library_call(viewer, qtbot_, two_layers):
+def test_wrap_and_register_steps_equal_the_library_calls(viewer, qtbot_, two_layers):
     from tissuecarto.napari import StepWidget
     from tissuecarto.propagation import METHODS, propagate
 
@@ -437,14 +470,9 @@ def test_wrap_step_equals_the_library_call(viewer, qtbot_, two_layers):
     if method == "rigid":  # the wrap really moved the keyframe onto the later frames
         assert surface_distances(got[2].vertices, targets[2]).max() < 0.5
         assert np.abs(got[2].vertices - keyframe.vertices).max() > 5.0
+    # register the keyframe onto frame 2 of the targets
+    from tissuecarto import registration as reg
 
-
-def test_register_step_equals_the_library_call(viewer, qtbot_, two_layers):
-    reg = pytest.importorskip("tissuecarto.registration")
-    from tissuecarto.napari import StepWidget
-
-    keyframe, targets = two_layers
-    w = StepWidget(viewer)
     viewer.dims.set_current_step(0, 2)
     w.set(step="register", source="keyframe", target="targets", scale=False)
     w.run_step()
@@ -464,17 +492,17 @@ def test_project_step_equals_the_library_call(viewer, qtbot_, run_folder):
     opener.open_run(run_folder["path"])
     _wait(qtbot_, opener)
     w = StepWidget(viewer)
-    w.set(step="project", source="wrapped", image="volume", grid=48, offsets=(-2.5, 0, 2.5))
+    w.set(step="project", source="wrapped", image="volume", grid=32, offsets=(-2.5, 0, 2.5))
     w.run_step()
     _wait(qtbot_, w)
     layer = viewer.layers["projection of volume"]
-    assert layer.data.shape == (3, 3, 48, 48)
+    assert layer.data.shape == (3, 3, 32, 32)
     np.testing.assert_allclose(layer.translate[1], -2.5)
     run = opener.run
     vols = run.volumes(lazy=False)
     for t in (0, 2):
         ref = proj_mod.project(run.wrapped[t], vols[t], resolution=VOXEL,
-                               offsets=(-2.5, 0.0, 2.5), grid=48)
+                               offsets=(-2.5, 0.0, 2.5), grid=32)
         np.testing.assert_array_equal(layer.data[t], ref.data[0])
     # the surface lies in the bright shell: the middle layer is brighter than the outer ones
     mid = np.nanmean(layer.data[:, 1])
@@ -503,43 +531,6 @@ def test_step_bad_input_and_worker_failures_are_reported(viewer, qtbot_, two_lay
     qtbot_.waitUntil(lambda: not w.busy, timeout=30_000)
     assert isinstance(w.last_error, _widgets.StepFailed)  # a RuntimeError, re-raised
     assert "wrap exploded" in w._status.value and len(viewer.layers) == n_layers
-
-
-def test_screenshot_of_the_3d_canvas_is_not_blank(viewer, qtbot_, run_folder):
-    from tissuecarto.napari import MovieRunWidget, StepWidget
-
-    w = MovieRunWidget(viewer)
-    viewer.window.add_dock_widget(w, name="Open movie run")
-    viewer.window.add_dock_widget(StepWidget(viewer), name="Run a step")
-    w.open_run(run_folder["path"])
-    _wait(qtbot_, w)
-    for ly in viewer.layers:
-        if ly.name.startswith("projection"):
-            ly.visible = False
-    viewer.layers["volume"].colormap = "magenta"
-    viewer.dims.ndisplay = 3
-    viewer.camera.angles = (10, -30, 60)
-    viewer.reset_view()
-    viewer.dims.set_current_step(0, 1)
-    qtbot_.wait(200)
-    img = viewer.screenshot(canvas_only=True, flash=False)
-    assert img.ndim == 3 and img.shape[2] == 4
-    background = img[0, 0, :3]
-    differs = np.any(np.abs(img[..., :3].astype(int) - background) > 30, axis=2)
-    assert differs.mean() > 0.05  # the surface covers part of the canvas
-    # the checkerboard texture shows both light and dark squares
-    gray = img[..., :3].astype(int)
-    on = gray[differs]
-    assert np.ptp(on.mean(axis=1)) > 80
-    if os.environ.get("TISSUECARTO_UPDATE_SCREENSHOT"):
-        full = viewer.screenshot(canvas_only=False, flash=False)
-        from skimage.io import imsave
-        from skimage.transform import rescale
-
-        small = rescale(full[..., :3], 0.75, channel_axis=2, anti_aliasing=True)
-        (ROOT / "docs").mkdir(exist_ok=True)
-        imsave(ROOT / "docs" / "napari.png", (small * 255).astype(np.uint8),
-               check_contrast=False)
 
 
 def test_manifest_is_valid_and_discovered():
