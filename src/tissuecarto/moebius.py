@@ -284,17 +284,32 @@ def _strip_lookup(tm: AnnulusMap, points: np.ndarray, values: np.ndarray) -> np.
     return _lookup_3d(tiled_s, faces, p * [scale, 1.0], vals)
 
 
+def _swap_ends(am: AnnulusMap) -> AnnulusMap:
+    """The same annulus map with the boundary loops exchanged: (s, theta) -> (1 - s, -theta),
+    which keeps the orientation."""
+    from dataclasses import replace
+
+    strip = np.column_stack([1.0 - am.strip[:, 0], np.mod(-am.strip[:, 1], 2 * np.pi)])
+    cut = np.column_stack([1.0 - am.cut_strip[:, 0], -am.cut_strip[:, 1]])
+    cut[:, 1] -= cut[:, 1].min()
+    rad = np.exp(2 * np.pi * am.modulus * (strip[:, 0] - 1.0))
+    uv = np.column_stack([rad * np.cos(strip[:, 1]), rad * np.sin(strip[:, 1])])
+    return replace(am, uv=uv, strip=strip, cut_strip=cut, boundaries=am.boundaries[::-1])
+
+
 def wrap_via_cylinder(source: Mesh, target: Mesh, *, signal: str = "area", n_r: int = 64,
-                      n_theta: int = 256, allow_reflection: bool = False, fit: bool = False,
+                      n_theta: int = 256, swap_ends: bool = True,
+                      allow_reflection: bool = False, fit: bool = False,
                       fit_options: dict | None = None, source_map: AnnulusMap | None = None,
                       target_map: AnnulusMap | None = None, measure: bool = True
                       ) -> tuple[Mesh, dict]:
     """Wrap a cylinder-topology source mesh onto a cylinder-topology target through the
     periodic strip of their annulus maps (:func:`tissuecarto.parametrize.map_to_annulus`).
 
-    The first boundary loop of each (the shorter, by default) corresponds to the first of the
-    other. The harmonic coordinate ``s`` in [0, 1] is kept, and the angle offset is found by
-    circular cross-correlation of the alignment signal on an (s, theta) grid.
+    The harmonic coordinate ``s`` in [0, 1] (0 on one boundary loop, 1 on the other) is kept,
+    and the angle offset is found by circular cross-correlation of the alignment signal on an
+    (s, theta) grid; with ``swap_ends`` both pairings of the boundary loops are tried and the
+    one with the higher overlap is used.
 
     Parameters
     ----------
@@ -302,6 +317,8 @@ def wrap_via_cylinder(source: Mesh, target: Mesh, *, signal: str = "area", n_r: 
         Meshes with two boundary loops each (µm).
     signal, n_r, n_theta, allow_reflection, fit, fit_options, measure
         As in :func:`wrap_via_disk`; ``n_r`` samples ``s``.
+    swap_ends : bool
+        Try both pairings of the boundary loops (default; else the shorter loops correspond).
     source_map, target_map : AnnulusMap, optional
 
     Returns
@@ -318,8 +335,15 @@ def wrap_via_cylinder(source: Mesh, target: Mesh, *, signal: str = "area", n_r: 
     th = 2 * np.pi * np.arange(n_theta) / n_theta
     grid = np.column_stack([np.repeat(s, n_theta), np.tile(th, n_r)])
     ps = _strip_lookup(sm, grid, fs).reshape(n_r, n_theta)
-    pt = _strip_lookup(tm, grid, ft).reshape(n_r, n_theta)
-    rot = align_circular(ps, pt, allow_reflection=allow_reflection)
+    # which boundary of the target matches the source's first one: try both unless told
+    cands = [tm] if target_map is not None or not swap_ends else [tm, _swap_ends(tm)]
+    best = None
+    for cand in cands:
+        pt = _strip_lookup(cand, grid, ft).reshape(n_r, n_theta)
+        r = align_circular(ps, pt, allow_reflection=allow_reflection)
+        if best is None or r.overlap > best[1].overlap:
+            best = (cand, r)
+    tm, rot = best
     theta = sm.strip[:, 1]
     theta = rot.angle - theta if rot.reflected else theta + rot.angle
     moved = np.column_stack([sm.strip[:, 0], theta])

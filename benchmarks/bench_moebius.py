@@ -1,0 +1,115 @@
+"""Moebius wrapping of the full-resolution midgut, frame 1 -> 20 and 20 -> 1, side by side
+with the reference library (blender-tissue-cartography, in its own venv, via subprocess).
+
+Usage: .venv/bin/python benchmarks/bench_moebius.py [--repeats 3] [--refvenv /work/refvenv]
+
+Prints median timings (s), the overlap of the aligned signals, fidelity both ways (µm) with and
+without the fitting step, flipped faces, and the ratio of the reference's time to ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from tissuecarto import read_mesh
+from tissuecarto.metrics import fidelity
+from tissuecarto.moebius import wrap_via_sphere
+from tissuecarto.wrapping import flipped_faces
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "midgut"
+
+REF_SCRIPT = r"""
+import sys, time, json, warnings
+import numpy as np
+warnings.simplefilter("ignore")
+from blender_tissue_cartography import mesh as tcmesh, harmonic as tcharm
+src, tgt, out = sys.argv[1], sys.argv[2], sys.argv[3]
+ms, mt = tcmesh.ObjMesh.read_obj(src), tcmesh.ObjMesh.read_obj(tgt)
+t0 = time.perf_counter()
+coords, overlap = tcharm.wrap_coords_via_sphere(ms, mt)
+dt = time.perf_counter() - t0
+np.save(out, np.asarray(coords, dtype=np.float64))
+print(json.dumps({"seconds": dt, "overlap": float(overlap)}))
+"""
+
+
+def _row(name, sec, overlap, fid, flips):
+    t2w, w2t = fid.target_to_wrapped, fid.wrapped_to_target
+    print(f"  {name:<26} {sec:7.2f} s  overlap {overlap:5.3f}  t->w max {t2w.max:6.2f} "
+          f"p95 {t2w.p95:5.3f} mean {t2w.mean:5.3f}  w->t max {w2t.max:6.2g}  flipped {flips}")
+
+
+def run_reference(refvenv: Path, src: Path, tgt: Path, source_mesh, target_mesh):
+    py = refvenv / "bin" / "python"
+    if not py.exists():
+        print(f"  reference: {py} not found, skipped")
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "coords.npy")
+        res = subprocess.run([str(py), "-c", REF_SCRIPT, str(src), str(tgt), out],
+                             check=False, capture_output=True, text=True, timeout=1800)
+        if res.returncode != 0:
+            print("  reference failed:", res.stderr.strip().splitlines()[-1:])
+            return None
+        info = json.loads(res.stdout.strip().splitlines()[-1])
+        coords = np.load(out)
+    wrapped = source_mesh.with_vertices(coords)
+    fid = fidelity(wrapped, target_mesh)
+    flips = int(np.count_nonzero(flipped_faces(wrapped, target_mesh)))
+    return info["seconds"], info["overlap"], fid, flips
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--refvenv", type=Path, default=Path("/work/refvenv"))
+    ap.add_argument("--no-reference", action="store_true")
+    args = ap.parse_args()
+    if not DATA.exists():
+        print(f"midgut data not found at {DATA}")
+        return 1
+    print(f"load: {os.getloadavg()}")
+    pairs = [(1, 20), (20, 1)]
+    for a, b in pairs:
+        src, tgt = DATA / f"mesh_{a:02d}.obj", DATA / f"mesh_{b:02d}.obj"
+        s, t = read_mesh(src), read_mesh(tgt)
+        print(f"midgut {a} -> {b}: {s.n_vertices} -> {t.n_vertices} vertices")
+        for fit in (False, True):
+            times, last = [], None
+            for _ in range(args.repeats):
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    t0 = time.perf_counter()
+                    w, rep = wrap_via_sphere(s, t, fit=fit, measure=False)
+                    times.append(time.perf_counter() - t0)
+                last = (w, rep)
+            w, rep = last
+            fid = fidelity(w, t)
+            flips = int(np.count_nonzero(flipped_faces(w, t)))
+            _row(f"tissuecarto fit={fit}", float(np.median(times)), rep["overlap"], fid, flips)
+            if not fit:
+                ours_unfitted = float(np.median(times))
+            else:
+                ours_fitted = float(np.median(times))
+        if not args.no_reference:
+            ref = run_reference(args.refvenv, src, tgt, s, t)
+            if ref is not None:
+                _row("reference (unfitted)", *ref)
+                print(f"  reference / ours time: unfitted {ref[0] / ours_unfitted:.1f}x, "
+                      f"fitted {ref[0] / ours_fitted:.1f}x")
+    print(f"load: {os.getloadavg()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
