@@ -182,39 +182,44 @@ def _seamed_map(mesh: Mesh, u: np.ndarray, v: np.ndarray, radial: np.ndarray) ->
     """Build a UV map with a seam from per-vertex azimuth u in [0, 1) and v.
 
     The faces crossing the branch cut u = 0 ~ 1 are put on its high side: their corners on
-    the low side get UV vertices shifted by one period (shared among the crossing faces) and
-    clamped onto the map edge u = 1, so the seam vertices lie exactly on the edge of
-    [0, 1]², only the seam faces are distorted, and the seam is the lower rim of the strip of
-    crossing faces (a simple path where that strip is a simple band). Faces winding around the axis (the poles
-    of a closed surface) get a private UV vertex for their corner nearest the axis, placed at
-    the mean azimuth of the other two corners.
+    the low side get UV vertices shifted by one period, shared among the crossing faces, so the
+    seam is the lower rim of the strip of crossing faces. Pole corners (on the axis, or the
+    corner nearest the axis of a face that winds around it) get a private UV vertex per face,
+    at the mean azimuth of the face's other corners. The overshoot beyond u = 1 is absorbed by
+    a monotone piecewise-linear compression of the last strip of the map (the rest of the map
+    is untouched), so u ends in [0, 1] without degenerate or flipped seam faces.
     """
     f = mesh.faces
     n, m = mesh.n_vertices, mesh.n_faces
+    rows = np.arange(m)
     fu = u[f]  # (m, 3)
     d01, d12, d20 = _wrap(fu[:, 1] - fu[:, 0]), _wrap(fu[:, 2] - fu[:, 1]), _wrap(fu[:, 0] - fu[:, 2])
     wind = np.rint(d01 + d12 + d20).astype(np.int64) != 0
-    # unwrapped corner azimuths, relative to corner 0
-    uc = np.stack([fu[:, 0], fu[:, 0] + d01, fu[:, 0] + d01 + d12], axis=1)
-    is_pole = np.zeros((m, 3), bool)
-    wf = np.flatnonzero(wind)
-    if len(wf):
-        p = np.argmin(radial[f[wf]], axis=1)  # corner nearest the axis
-        a_, b_ = (p + 1) % 3, (p + 2) % 3
-        ua = fu[wf, a_]
-        ub = ua + _wrap(fu[wf, b_] - ua)
-        uc[wf, a_], uc[wf, b_], uc[wf, p] = ua, ub, 0.5 * (ua + ub)
-        is_pole[wf, p] = True
-    uc -= np.floor(uc.min(axis=1, keepdims=True))  # lowest corner in [0, 1)
-    shift = np.rint(uc - fu).astype(np.int64)  # 0, or 1 beyond the cut
-    shift[is_pole] = 0
-    uv_u = np.where(is_pole, np.minimum(uc, 1.0), np.where(shift > 0, 1.0, fu))
+    scale = float(radial.max()) if len(radial) else 0.0
+    is_pole = (radial <= 1e-9 * scale)[f]  # corners exactly on the axis
+    wf = np.flatnonzero(wind & ~is_pole.any(axis=1))
+    is_pole[wf, np.argmin(radial[f[wf]], axis=1)] = True  # the corner nearest the axis
+    is_pole[is_pole.all(axis=1)] = False  # degenerate faces on the axis: nothing to do
+    keep = ~is_pole
+    ref = np.argmax(keep, axis=1)  # first ordinary corner
+    u_ref = fu[rows, ref][:, None]
+    uc = u_ref + _wrap(fu - u_ref)  # ordinary corners unwrapped about the reference corner
+    uc -= np.floor(np.where(keep, uc, np.inf).min(axis=1, keepdims=True))  # lowest in [0, 1)
+    shift = np.where(keep, np.rint(uc - fu), 0).astype(np.int64)  # 1 beyond the cut, else 0
+    pole_u = (np.where(keep, uc, 0.0).sum(axis=1) / keep.sum(axis=1))[:, None]
+    uv_u = np.where(keep, fu + shift, pole_u)
     key = f + n * shift
-    key[is_pole] = 3 * n + np.flatnonzero(is_pole.ravel())
+    key[is_pole] = 2 * n + np.flatnonzero(is_pole.ravel())
     uniq, inv = np.unique(key.ravel(), return_inverse=True)
     uv = np.empty((len(uniq), 2))
     uv[inv, 0] = uv_u.ravel()
     uv[inv, 1] = v[f].ravel()
+    over = float(uv[:, 0].max()) - 1.0
+    if over > 0:
+        width = min(0.5, max(3.0 * over, 0.02))
+        knee = 1.0 - width
+        hi = uv[:, 0] > knee
+        uv[hi, 0] = knee + (uv[hi, 0] - knee) * (width / (width + over))
     np.clip(uv, 0.0, 1.0, out=uv)
     return mesh.replace(uv=uv, uv_faces=inv.reshape(m, 3))
 
@@ -235,9 +240,10 @@ def cylindrical_uv(mesh: Mesh, axis=None, center=None) -> Mesh:
     -------
     Mesh
         A new mesh (same vertices and faces) with ``uv`` (k, 2) in [0, 1]² and ``uv_faces``.
-        ``u = azimuth / 2 pi``, ``v = (h - h_min) / (h_max - h_min)``. Faces crossing the
-        seam have their own UV vertices, which lie on the map edge u = 0 or u = 1. For meshes
-        with counter-clockwise faces seen from outside, the UV triangles are counter-clockwise.
+        ``u = azimuth / 2 pi`` (in the last strip of the map, next to the seam, compressed
+        just enough for the seam faces to fit below 1), ``v = (h - h_min) / (h_max - h_min)``.
+        Faces crossing the seam have their own UV vertices. For meshes with counter-clockwise
+        faces seen from outside, the UV triangles are counter-clockwise.
     """
     c, a, e1, e2 = _frame(mesh, axis, center)
     d = mesh.vertices - c
@@ -353,17 +359,13 @@ def flipped_triangles(mesh: Mesh, per_island: bool = True) -> np.ndarray:
     return s * sign <= 0
 
 
-def _dilate(faces_sel: np.ndarray, uv_faces: np.ndarray, n_uv: int, rings: int) -> np.ndarray:
-    """UV vertices within ``rings`` face-rings of the selected faces, as a bool mask."""
-    verts = np.zeros(n_uv, bool)
-    verts[uv_faces[faces_sel].ravel()] = True
-    for _ in range(rings):
-        touch = verts[uv_faces].any(axis=1)
-        verts[uv_faces[touch].ravel()] = True
-    return verts
+def _flips_with_labels(uv: np.ndarray, uv_faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    s = signed_areas_2d(uv, uv_faces)
+    total = np.bincount(labels, weights=s)
+    return s * np.where(total >= 0, 1.0, -1.0)[labels] <= 0
 
 
-def repair_uv(mesh: Mesh, rings: int = 2, weights: str = "uniform", max_rounds: int = 8,
+def repair_uv(mesh: Mesh, rings: int = 2, weights: str = "uniform", max_rounds: int = 4,
               whole_islands: bool = False) -> Mesh:
     """Remove flipped UV triangles by a harmonic (Tutte) solve with island boundaries fixed.
 
@@ -386,7 +388,7 @@ def repair_uv(mesh: Mesh, rings: int = 2, weights: str = "uniform", max_rounds: 
         Laplacian weights: 'uniform' (Tutte, graph Laplacian of the UV layout) or 'cotan'
         (cotangent weights of the 3D surface, closer to conformal, not always positive).
     max_rounds : int
-        Rounds of region growth before giving up.
+        Rounds of region growth before the last round frees whole islands.
     whole_islands : bool
         Free the interior of every island that has a flipped triangle right away.
 
@@ -399,40 +401,43 @@ def repair_uv(mesh: Mesh, rings: int = 2, weights: str = "uniform", max_rounds: 
     _require_uv(mesh)
     if weights not in ("uniform", "cotan"):
         raise ValueError(f"weights must be 'uniform' or 'cotan', got {weights!r}")
-    flipped = flipped_triangles(mesh)
+    uvf = mesh.uv_faces
+    n_uv, m = len(mesh.uv), mesh.n_faces
+    island = uv_islands(mesh)
+    flipped = _flips_with_labels(mesh.uv, uvf, island)
     if not flipped.any():
         return mesh.replace(uv=mesh.uv.copy())
-    n_uv = len(mesh.uv)
-    uvf = mesh.uv_faces
     if weights == "uniform":
         lap = -_uniform_laplacian(uvf, n_uv)
     else:
         cut = mesh.cut_along_seams()
-        lap = -cotangent_laplacian(cut.vertices, cut.faces)
-        lap = sp.csr_matrix(lap)
-    fixed_always = uv_boundary_vertices(mesh)
+        lap = -sp.csr_matrix(cotangent_laplacian(cut.vertices, cut.faces))
+    fixed = uv_boundary_vertices(mesh)
     unused = np.ones(n_uv, bool)
     unused[uvf.ravel()] = False
-    fixed_always |= unused
-    island = uv_islands(mesh)
+    fixed |= unused
+    # face -> UV vertex incidence, for growing regions ring by ring with sparse products
+    inc = sp.csr_matrix((np.ones(3 * m), (np.repeat(np.arange(m), 3), uvf.ravel())),
+                        shape=(m, n_uv))
+    inc_t = inc.T.tocsr()
     uv = mesh.uv.copy()
-    r = int(rings)
-    for rnd in range(max_rounds + 1):
-        sel = np.flatnonzero(flipped)
+    r = max(int(rings), 0)
+    for rnd in range(int(max_rounds) + 1):
         if whole_islands or rnd == max_rounds:
-            bad_islands = np.unique(island[sel])
             free = np.zeros(n_uv, bool)
-            free[uvf[np.isin(island, bad_islands)].ravel()] = True
+            free[uvf[np.isin(island, np.unique(island[flipped]))].ravel()] = True
         else:
-            free = _dilate(sel, uvf, n_uv, r)
-        free &= ~fixed_always
-        if not free.any():
+            free = (inc_t @ flipped.astype(np.float64)) > 0
+            for _ in range(r):
+                touch = (inc @ free.astype(np.float64)) > 0
+                free = (inc_t @ touch.astype(np.float64)) > 0
+        free &= ~fixed
+        if free.any():
+            uv = _harmonic_fill(lap, uv, free)
+            flipped = _flips_with_labels(uv, uvf, island)
+        if not flipped.any() or whole_islands or rnd == max_rounds:
             break
-        uv = _harmonic_fill(lap, uv, free)
-        flipped = flipped_triangles(mesh.replace(uv=uv))
-        if not flipped.any() or whole_islands:
-            break
-        r *= 2
+        r = max(2 * r, 1)
     if flipped.any():
         warnings.warn(f"repair_uv: {int(flipped.sum())} flipped UV triangles remain "
                       f"(corners fixed on island boundaries?)", UVWarning, stacklevel=2)
@@ -501,8 +506,9 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, wrap: bool = True, chunk: int = 2_
     tri = mesh.uv[mesh.uv_faces]  # (m, 3, 2)
     fid = np.arange(mesh.n_faces)
     if wrap:
+        # the map is periodic on [0, 1): a triangle touching u = 1 exactly is not copied
         lo = np.floor(tri.min(axis=1))
-        hi = np.floor(tri.max(axis=1))
+        hi = np.maximum(np.ceil(tri.max(axis=1)) - 1, lo)
         # copies shifted by -k for every integer cell k the triangle touches
         nx = (hi[:, 0] - lo[:, 0] + 1).astype(np.int64)
         ny = (hi[:, 1] - lo[:, 1] + 1).astype(np.int64)
