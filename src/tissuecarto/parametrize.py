@@ -138,7 +138,7 @@ def _face_centroids_on_sphere(points, faces):
 
 
 def center_sphere(points: np.ndarray, faces: np.ndarray, weights: np.ndarray | None = None,
-                  tol: float = 1e-6, max_iter: int = 100) -> tuple[np.ndarray, int]:
+                  tol: float = 1e-5, max_iter: int = 100) -> tuple[np.ndarray, int]:
     """Möbius centering on the sphere: move the weighted centre of mass to the origin.
 
     The measure is ``weights`` (default: the sphere triangles' areas) placed at the triangles'

@@ -52,6 +52,10 @@ def _index(l: int, m: int) -> int:
     return l * l + l + m
 
 
+def _index_array(l: np.ndarray, m: np.ndarray) -> np.ndarray:
+    return l * l + l + m
+
+
 def sph_harm_matrix(points: np.ndarray, l_max: int) -> np.ndarray:
     """Complex spherical harmonics at points of the sphere.
 
@@ -68,16 +72,24 @@ def sph_harm_matrix(points: np.ndarray, l_max: int) -> np.ndarray:
         Column ``l*l + l + m`` holds ``Y_lm`` (orthonormal on the sphere, Condon-Shortley
         phase; the same functions as ``scipy.special.sph_harm_y``).
     """
+    return _sph_harm(points, l_max, negative=True)
+
+
+def _sph_harm(points: np.ndarray, l_max: int, negative: bool) -> np.ndarray:
+    """``Y_lm`` by the stable three-term recursion of the normalized associated Legendre
+    functions; loops over degrees and orders only, vectorized over points. With
+    ``negative=False`` the columns of m < 0 are left zero (for real signals they follow from
+    ``Y_{l,-m} = (-1)^m conj(Y_lm)``)."""
     p = np.asarray(points, dtype=np.float64)
     p = p / np.linalg.norm(p, axis=1, keepdims=True)
     ct = np.clip(p[:, 2], -1.0, 1.0)
     st = np.sqrt(np.maximum(1.0 - ct * ct, 0.0))
     phase = np.exp(1j * np.arctan2(p[:, 1], p[:, 0]))
     n = len(p)
-    out = np.empty((n, (l_max + 1) ** 2), dtype=np.complex128)
+    out = np.zeros((n, (l_max + 1) ** 2), dtype=np.complex128)
     pmm = np.full(n, np.sqrt(1.0 / (4.0 * np.pi)))
     eim = np.ones(n, dtype=np.complex128)
-    for m in range(l_max + 1):  # loops over degrees and orders only, vectorized over points
+    for m in range(l_max + 1):
         if m > 0:
             pmm = -np.sqrt((2.0 * m + 1.0) / (2.0 * m)) * st * pmm
             eim = eim * phase
@@ -95,7 +107,7 @@ def sph_harm_matrix(points: np.ndarray, l_max: int) -> np.ndarray:
                 plm2, plm1 = plm1, cur
             y = cur * eim
             out[:, _index(l, m)] = y
-            if m > 0:
+            if m > 0 and negative:
                 out[:, _index(l, -m)] = (-1) ** m * np.conj(y)
     return out
 
@@ -109,7 +121,7 @@ def sph_harm_coefficients(points: np.ndarray, values: np.ndarray, weights: np.nd
     points : (n, 3) float64
         Sample directions.
     values : (n,) float64
-        The signal.
+        The signal (real).
     weights : (n,) float64
         Quadrature weights (e.g. the vertex areas of a spherical mesh; they are rescaled to sum
         to 4π).
@@ -121,8 +133,12 @@ def sph_harm_coefficients(points: np.ndarray, values: np.ndarray, weights: np.nd
     """
     w = np.asarray(weights, dtype=np.float64)
     w = w * (4.0 * np.pi / w.sum())
-    y = sph_harm_matrix(points, l_max)
-    return np.conj(y).T @ (w * np.asarray(values, dtype=np.float64))
+    y = _sph_harm(points, l_max, negative=False)
+    c = np.conj(y).T @ (w * np.asarray(values, dtype=np.float64))
+    ls, ms = _lm(l_max)  # real signal: f_{l,-m} = (-1)^m conj(f_lm)
+    neg = ms < 0
+    c[neg] = (-1.0) ** ms[neg] * np.conj(c[_index_array(ls[neg], -ms[neg])])
+    return c
 
 
 def sph_harm_evaluate(coefficients: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -286,7 +302,7 @@ def _reflect_coefficients(c: np.ndarray, l_max: int) -> np.ndarray:
 def align_sphere(source_points: np.ndarray, source_values: np.ndarray, source_weights: np.ndarray,
                  target_points: np.ndarray, target_values: np.ndarray, target_weights: np.ndarray,
                  l_max: int = 12, n_grid: int | None = None, allow_reflection: bool = False,
-                 n_refine: int = 4) -> RotationFit:
+                 n_refine: int = 3) -> RotationFit:
     """The rotation of the sphere that best maps a source signal onto a target signal.
 
     Finds ``R`` maximizing ``∫ g(x) f(R^{-1} x) dx``: the source point ``x`` corresponds to the
@@ -320,7 +336,7 @@ def align_sphere(source_points: np.ndarray, source_values: np.ndarray, source_we
 
 def align_sphere_coefficients(f: np.ndarray, g: np.ndarray, l_max: int,
                               n_grid: int | None = None, allow_reflection: bool = False,
-                              n_refine: int = 4) -> RotationFit:
+                              n_refine: int = 3) -> RotationFit:
     """:func:`align_sphere` from spherical-harmonic coefficients (``(l_max+1)**2`` each)."""
     n_ang = int(n_grid or max(4 * l_max, 32))
     n_beta = max(n_ang // 2, 16)
@@ -359,7 +375,7 @@ def _local_grid(f, g, l_max, alphas, betas, gammas):
     return out
 
 
-def _refine(f, g, l_max, alpha, beta, gamma, step, passes: int = 5, n: int = 7):
+def _refine(f, g, l_max, alpha, beta, gamma, step, passes: int = 5, n: int = 5):
     """Zoom in on a correlation maximum with successively finer local Euler-angle grids."""
     val = -np.inf
     for _ in range(passes):
