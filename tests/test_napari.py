@@ -152,15 +152,15 @@ def _shell_volume(mesh: Mesh, shape, voxel, width=2.5) -> np.ndarray:
     return (vol * (1.0 + idx[:, 1].reshape(shape) / shape[1])).astype(np.float32)
 
 
-def _write_projection(prefix: Path, data: np.ndarray, offsets) -> None:
-    """A projection TIFF as the movie pipeline writes it (ImageJ ZCYX, µm, JSON sidecar)."""
-    zcyx = np.transpose(data, (1, 0, 2, 3)).astype(np.float32)
-    step = float(np.diff(offsets)[0])
-    tifffile.imwrite(prefix.with_suffix(".tif"), zcyx, imagej=True,
-                     resolution=(1.0, 1.0), metadata={"axes": "ZCYX", "spacing": step,
-                                                      "unit": "um"})
-    prefix.with_suffix(".json").write_text(json.dumps({"offsets": list(offsets),
-                                                       "grid": data.shape[-1]}))
+def _write_projection(proj, out: Path, t: int) -> None:
+    """Frame t's projection files under the run folder's names, by the package's writer."""
+    from tissuecarto.io.outputs import write_projection
+
+    d = out / "projections"
+    got = write_projection(proj, d / f"frame_{t:04d}")
+    os.replace(got["projection"], d / f"frame_{t:04d}.tif")
+    os.replace(got["json"], d / f"frame_{t:04d}.json")
+    assert got["positions"] == d / f"frame_{t:04d}_positions.tif"
 
 
 @pytest.fixture(scope="module")
@@ -172,8 +172,9 @@ def run_folder(tmp_path_factory, keyframe):
     src.mkdir()
     shape = (42, 104, 56)
     base = _shell_volume(keyframe, shape, VOXEL)
-    frames = []
-    wrapped = []
+    from tissuecarto.projection import project
+
+    frames, wrapped, projections = [], [], []
     for i in range(N_FRAMES):
         t = 10 + i
         mesh = keyframe.with_vertices(keyframe.vertices + i * SHIFT).replace(name=f"f{t}")
@@ -183,17 +184,18 @@ def run_folder(tmp_path_factory, keyframe):
         write_mesh(target, src / f"mesh_{t}.ply")
         vol = np.roll(base, 2 * i, axis=1)
         tifffile.imwrite(src / f"image_{t}.tif", vol, imagej=True, metadata={"axes": "ZYX"})
-        # (C=1, L=3, G, G): any content with known values, here slices of the volume
-        proj = np.stack([vol[15 + 5 * k, :GRID, :GRID] for k in range(3)])[None]
-        proj = np.concatenate([proj, 2 * proj])  # two channels
-        (out / "projections").mkdir(exist_ok=True)
-        _write_projection(out / "projections" / f"frame_{t:04d}", proj, OFFSETS)
+        with warnings.catch_warnings():  # a few flipped UV triangles of cylindrical_uv
+            warnings.simplefilter("ignore")
+            proj = project(mesh, np.stack([vol, 2 * vol]), resolution=VOXEL, offsets=OFFSETS,
+                           grid=GRID)
+        projections.append(proj.data)
+        _write_projection(proj, out, t)
         frames.append({"t": t, "mesh": f"../{src.name}/mesh_{t}.ply",
                        "image": str(src / f"image_{t}.tif"), "voxel_size": list(VOXEL)})
     (out / "run.json").write_text(json.dumps({
         "version": "0.1.0", "frames": frames, "keyframes": [{"t": 10}],
         "config": {"projection": {"grid": GRID, "offsets": list(OFFSETS)}}}))
-    return {"path": out, "wrapped": wrapped, "shape": shape}
+    return {"path": out, "wrapped": wrapped, "shape": shape, "projections": projections}
 
 
 # ---------------------------------------------------------------------------- layer data
@@ -272,6 +274,7 @@ def test_read_movie_run(run_folder):
         np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-5)
         np.testing.assert_allclose(a.uv, b.uv, atol=1e-6)
     assert run.projections.shape == (3, 2, 3, GRID, GRID)
+    np.testing.assert_array_equal(run.projections, np.stack(run_folder["projections"]))
     np.testing.assert_allclose(run.projections[:, 1], 2 * run.projections[:, 0])
     np.testing.assert_allclose(run.projection_meta["offsets"], OFFSETS)
     assert run.projection_meta["scale"][0] == pytest.approx(2.5)

@@ -119,7 +119,8 @@ def _is_ours(path: Path) -> bool:
 
         with tifffile.TiffFile(path) as tf:
             ij = tf.imagej_metadata or {}
-        return "offsets" in ij or "tissuecarto" in json.dumps(ij, default=str).lower()
+        text = json.dumps(ij, default=str).lower()
+        return "offsets" in ij or "normal_offsets_um" in text or "tissuecarto" in text
     except (OSError, ValueError, tifffile.TiffFileError):
         return False
 

@@ -51,6 +51,7 @@ _T_KEYS = ("t", "time", "index", "frame")
 _MESH_KEYS = ("mesh", "mesh_path", "surface")
 _IMAGE_KEYS = ("image", "image_path", "volume", "volume_path")
 _VOXEL_KEYS = ("voxel_size", "resolution", "spacing")
+_OFFSET_KEYS = ("normal_offsets_um", "offsets")
 
 
 def _get(d: dict, keys: tuple[str, ...], default=None):
@@ -335,9 +336,18 @@ def read_projection_tiff(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
             warnings.warn(f"{side}: unreadable sidecar ({exc}); using the TIFF's calibration",
                           RunFolderWarning, stacklevel=2)
     offsets = None
-    for src in (sidecar or {}, (sidecar or {}).get("parameters", {}) or {}, ij):
-        if isinstance(src, dict) and src.get("offsets") is not None:
-            off = src["offsets"]
+    info = {}
+    if isinstance(ij.get("Info"), str):  # write_projection puts the offsets there as JSON
+        try:
+            info = json.loads(ij["Info"])
+        except json.JSONDecodeError:
+            info = {}
+    sources = (sidecar or {}, (sidecar or {}).get("params", {}) or {}, info, ij)
+    for src in sources:
+        if not isinstance(src, dict):
+            continue
+        off = next((src[k] for k in _OFFSET_KEYS if src.get(k) is not None), None)
+        if off is not None:
             if isinstance(off, str):
                 off = [float(x) for x in off.replace(",", " ").split()]
             offsets = np.asarray(off, dtype=np.float64).reshape(-1)
