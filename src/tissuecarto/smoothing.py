@@ -17,7 +17,7 @@ from typing import Literal
 import numpy as np
 import scipy.sparse as sp
 
-from .geometry import cotangent_laplacian, mass_matrix, uniform_laplacian
+from .geometry import cotangent_laplacian, mass_matrix
 from .mesh import Mesh
 
 __all__ = [
@@ -46,8 +46,15 @@ def edge_weights(vertices: np.ndarray, faces: np.ndarray, weights: Weights = "un
     """
     n = len(vertices)
     if weights == "uniform":
-        lap = uniform_laplacian(faces, n)
-    elif weights == "cotangent":
+        f = np.asarray(faces, dtype=np.int64)
+        i, j = f.ravel(), np.roll(f, -1, axis=1).ravel()
+        w = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
+        w = (w + w.T).tocsr()
+        w.data[:] = 1.0
+        w.setdiag(0.0)
+        w.eliminate_zeros()
+        return w
+    if weights == "cotangent":
         lap = cotangent_laplacian(vertices, faces)
     else:
         raise ValueError(f"weights must be 'uniform' or 'cotangent', got {weights!r}")

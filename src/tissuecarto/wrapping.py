@@ -102,6 +102,39 @@ def _spd_solve(a: sp.spmatrix, rhs: np.ndarray) -> np.ndarray:
     return lu.solve(rhs)
 
 
+def _pcg_correction(a: sp.csr_matrix, rhs: np.ndarray, x: np.ndarray, rtol: float = 1e-3,
+                    atol: float = 1e-4, maxiter: int = 80) -> np.ndarray | None:
+    """Solve ``a y = rhs`` (SPD, (n, n); rhs (n, k)) starting from ``x``, by block Jacobi-
+    preconditioned conjugate gradients on the correction ``y - x``. Returns None when it does
+    not converge (the caller falls back to a direct solve).
+
+    Convergence: every column's residual below ``rtol`` times its initial residual or ``atol``
+    (µm-scaled, since the rows of ``a`` are normalized to a unit data weight).
+    """
+    r = rhs - a @ x
+    r0 = np.linalg.norm(r, axis=0)
+    goal = np.maximum(rtol * r0, atol * np.sqrt(len(x)))
+    if np.all(r0 <= goal):
+        return x
+    minv = 1.0 / a.diagonal()
+    z = minv[:, None] * r
+    p = z.copy()
+    rz = np.einsum("ij,ij->j", r, z)
+    d = np.zeros_like(x)
+    for _ in range(int(maxiter)):
+        ap = a @ p
+        alpha = rz / np.maximum(np.einsum("ij,ij->j", p, ap), 1e-300)
+        d += alpha * p
+        r -= alpha * ap
+        if np.all(np.linalg.norm(r, axis=0) <= goal):
+            return x + d
+        z = minv[:, None] * r
+        rz_new = np.einsum("ij,ij->j", r, z)
+        p = z + (rz_new / np.maximum(rz, 1e-300)) * p
+        rz = rz_new
+    return None
+
+
 def flipped_faces(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None
                   ) -> np.ndarray:
     """(m,) bool: faces of ``mesh`` whose normal points against the target surface's normal at
@@ -254,15 +287,52 @@ def _dilate_vertices(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> 
     return m > 0
 
 
+def _flipped_subset(mesh: Mesh, target: Mesh, loc: SurfaceLocator, faces_idx: np.ndarray
+                    ) -> np.ndarray:
+    """Exact flip test (see :func:`flipped_faces`) of some faces; returns the flipped ones."""
+    if len(faces_idx) == 0:
+        return faces_idx
+    v = mesh.vertices[mesh.faces[faces_idx]]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    _, face, _, _ = loc.query(v.mean(axis=1))
+    return faces_idx[np.einsum("ij,ij->i", n, target.face_normals[face]) <= 0.0]
+
+
+def _flip_candidates(mesh: Mesh, reference_normals: np.ndarray, min_cos: float = 0.7
+                     ) -> np.ndarray:
+    """Faces that may be flipped: a corner without a reference normal (a new vertex), or a
+    face normal far from the mean reference vertex normal of its corners."""
+    f = mesh.faces
+    nref = len(reference_normals)
+    new = (f >= nref).any(axis=1)
+    fc = np.minimum(f, nref - 1)
+    mean = reference_normals[fc].sum(axis=1)
+    cos = np.einsum("ij,ij->i", mesh.face_normals, mean) / np.maximum(
+        np.linalg.norm(mean, axis=1), 1e-300)
+    return np.flatnonzero(new | (cos < min_cos))
+
+
 def untangle(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None, rings: int = 2,
-             iterations: int = 5, max_rounds: int = 6, step: float = 0.5, fixed=None
-             ) -> tuple[Mesh, int]:
+             iterations: int = 5, max_rounds: int = 6, step: float = 0.5, fixed=None,
+             flipped: np.ndarray | None = None) -> tuple[Mesh, int]:
     """Remove flipped faces of a mesh lying on ``target`` by local on-surface smoothing.
 
     The vertices of flipped faces (see :func:`flipped_faces`) and ``rings`` rings around them
     are smoothed on the target surface (:func:`smooth_on_surface` restricted to them); the
     region grows by one ring per round until no face is flipped or ``max_rounds`` is reached.
     Vertices outside the region, and ``fixed`` ones (bool mask or indices), do not move.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        A mesh on the target surface.
+    target : Mesh
+    locator : SurfaceLocator, optional
+    rings, iterations, max_rounds, step
+        Region growth and smoothing per round.
+    fixed : (n,) bool or int array, optional
+    flipped : (p,) int64, optional
+        Indices of the flipped faces when already known (skips the full test).
 
     Returns
     -------
@@ -272,21 +342,26 @@ def untangle(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None, ri
         Faces still flipped at the end (0 on success).
     """
     loc = _locator(target, locator)
-    flips = flipped_faces(mesh, target, loc)
-    if not flips.any():
+    if flipped is None:
+        flipped = np.flatnonzero(flipped_faces(mesh, target, loc))
+    flipped = np.asarray(flipped, dtype=np.int64)
+    if len(flipped) == 0:
         return mesh, 0
     adj = _adjacency(mesh.faces, mesh.n_vertices)
     out = mesh
     for r in range(int(max_rounds)):
         bad = np.zeros(mesh.n_vertices, dtype=bool)
-        bad[mesh.faces[flips].ravel()] = True
+        bad[mesh.faces[flipped].ravel()] = True
         active = _dilate_vertices(bad, adj, rings + r)
         out = smooth_on_surface(out, target, iterations=iterations, step=step, locator=loc,
                                 active=active, fixed=fixed)
-        flips = flipped_faces(out, target, loc)
-        if not flips.any():
+        # only faces touching the moved region can have changed
+        touched = np.flatnonzero(active[mesh.faces].any(axis=1))
+        still = np.setdiff1d(flipped, touched)
+        flipped = np.union1d(still, _flipped_subset(out, target, loc, touched))
+        if len(flipped) == 0:
             break
-    return out, int(flips.sum())
+    return out, len(flipped)
 
 
 def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None = None,
@@ -352,7 +427,9 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
 def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
                 stiffness: float | tuple[float, ...] = (2.0, 1.0, 0.5),
                 coverage: float = 1.0, coverage_threshold: float = 0.0,
-                tolerance: float = 0.25, incremental: bool = True, min_cos: float = 0.0,
+                tolerance: float | tuple[float, float] = (1.0, 0.75), active_rings: int = 4,
+                coverage_mode: str = "vertex", active=None,
+                incremental: bool = True, min_cos: float = 0.0,
                 project: bool = True, smooth: int = 0,
                 locator: SurfaceLocator | None = None, return_info: bool = False):
     """Non-rigid fit of ``source`` onto ``target`` that lands on it *and* covers it.
@@ -390,14 +467,28 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
     coverage : float
         Weight of the target -> fit term relative to the fit -> target term (0 disables it and
         gives a regularized shrink-wrap).
+    coverage_mode : {'vertex', 'surface'}
+        How target vertices find their closest fitted point: 'surface' is the exact closest
+        point (an AABB tree of the fit every round; ``B_j`` barycentric); 'vertex' pairs each
+        target vertex with its nearest fitted vertex (a KD-tree, several times cheaper) and
+        measures and pulls only along that vertex's normal (a point-to-plane term).
     coverage_threshold : float
         Only target vertices farther than this from the current fit (µm) enter the coverage term.
-    tolerance : float
-        Stop the rounds once the largest distance both ways (µm) is below this.
+    tolerance : float or (float, float)
+        Stop the rounds once the largest distances fit -> target and target -> fit (µm) are
+        below these (the projection that follows removes the first; :func:`cover` mops up
+        the second).
     min_cos : float
         Correspondences whose normals (source vertex normal vs target face normal, target
         vertex normal vs fitted face normal) make a cosine below this are dropped: they pair
         opposite sides of thin folds. -1 keeps all.
+    active_rings : int
+        After the first round only vertices with residuals above half the tolerance (either
+        way) and this many rings around them move (the rest stay fixed), which makes later
+        rounds cheap where only parts of the surface still differ.
+    active : (n,) bool or int array, optional
+        Only these vertices (and rings around those with large residuals) take part in the
+        first round; default all.
     incremental : bool
         Regularize each round's displacement (True: allows large total deformation) or the total
         displacement from the source (False: stiffer).
@@ -424,42 +515,132 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
     x = x0.copy()
     faces = source.faces
     stiff = np.atleast_1d(np.asarray(stiffness, dtype=np.float64))
+    tol_w2t, tol_t2w = np.broadcast_to(np.asarray(tolerance, dtype=np.float64), (2,))
     if np.any(stiff < 0) or coverage < 0:
         raise ValueError("stiffness and coverage must be non-negative")
+    if coverage_mode not in ("vertex", "surface"):
+        raise ValueError(f"coverage_mode must be 'vertex' or 'surface', got {coverage_mode!r}")
     k = _graph_laplacian(faces, n)
+    adj = _adjacency(faces, n)
     tv = target.vertices
+    tn = target.vertex_normals
     ratio = n / max(len(tv), 1)
     info: dict = {"rounds": []}
+    # vertices whose closest target points are measured this round
+    queried = np.arange(n) if active is None else np.flatnonzero(
+        np.asarray(active, dtype=bool)) if np.asarray(active).dtype == bool else \
+        np.unique(np.asarray(active, dtype=np.int64))
+    if len(queried) == 0:
+        queried = np.arange(n)
+    pts = np.arange(len(tv))  # target vertices whose coverage is (re)measured this round
+    prev_face = np.zeros(len(tv), dtype=np.int64)
+    from .geometry import face_normals, vertex_normals
+
+    c_all = np.zeros((n, 3))
+    w_all = np.zeros(n)
     for it in range(int(iterations)):
         lam = float(stiff[min(it, len(stiff) - 1)])
-        d_fwd, fface, c, _ = loc.query(x)
-        wf = np.ones(n)
-        if min_cos > -1.0:
-            from .geometry import vertex_normals
-
-            cos = np.einsum("ij,ij->i", vertex_normals(x, faces), target.face_normals[fface])
+        d_fwd, fface, c, _ = loc.query(x[queried])
+        wf = np.ones(len(queried))
+        vn = vertex_normals(x, faces) if min_cos > -1.0 else None
+        if vn is not None:
+            cos = np.einsum("ij,ij->i", vn[queried], target.face_normals[fface])
             wf[(cos <= min_cos) & (d_fwd > 1e-9)] = 0.0
-        a = sp.diags(wf)
-        rhs = wf[:, None] * c
-        rnd = {"stiffness": lam, "w2t_max": float(d_fwd.max()), "w2t_mean": float(d_fwd.mean())}
-        if coverage > 0:
-            sel, b, d_bwd = _coverage_rows(x, faces, tv, coverage_threshold,
-                                           target.vertex_normals, min_cos)
-            rnd.update(t2w_max=float(d_bwd.max()), t2w_mean=float(d_bwd.mean()))
-            if rnd["w2t_max"] <= tolerance and rnd["t2w_max"] <= tolerance:
+        c_all[queried] = c
+        w_all[queried] = wf
+        rnd = {"stiffness": lam, "queried": len(queried), "w2t_max": float(d_fwd.max()),
+               "w2t_mean": float(d_fwd.mean())}
+        seed = np.zeros(n, dtype=bool)
+        seed[queried[d_fwd > 0.5 * tol_w2t]] = True
+        bm = None
+        if coverage > 0 and coverage_mode == "vertex":
+            # nearest fitted vertex of every target vertex; distance along that vertex's
+            # normal (the point-to-tangent-plane distance) measures and pulls
+            from scipy.spatial import cKDTree
+
+            if vn is None:
+                vn = vertex_normals(x, faces)
+            _, near = cKDTree(x).query(tv)
+            off = np.einsum("ij,ij->i", tv - x[near], vn[near])
+            ok = np.abs(off) > coverage_threshold
+            if min_cos > -1.0:
+                ok &= np.einsum("ij,ij->i", vn[near], tn) > min_cos
+            dist = np.abs(off)
+            rnd.update(t2w_max=float(dist.max()), t2w_mean=float(dist.mean()))
+            if rnd["w2t_max"] <= tol_w2t and rnd["t2w_max"] <= tol_t2w:
                 info["rounds"].append(rnd)
                 break
-            w = coverage * ratio
-            a = a + w * (b.T @ b)
-            rhs = rhs + w * (b.T @ tv[sel])
-        elif rnd["w2t_max"] <= tolerance:
+            seed[near[dist > 0.5 * tol_t2w]] = True
+            sel = np.flatnonzero(ok)
+            bm = sp.csr_matrix((np.ones(len(sel)), (np.arange(len(sel)), near[sel])),
+                               shape=(len(sel), n))
+            tsel = x[near[sel]] + off[sel, None] * vn[near[sel]]
+        elif coverage > 0:
+            # closest points on the part of the fit that moved (all of it in round one)
+            moving = np.arange(len(faces)) if len(queried) == n else \
+                np.flatnonzero(np.isin(faces, queried).any(axis=1))
+            sloc = SurfaceLocator(x, faces[moving])
+            dist, sface, _, bary = sloc.query(tv[pts])
+            gface = moving[sface]
+            prev_face[pts] = gface
+            ok = dist > coverage_threshold
+            if vn is not None:
+                fn = face_normals(x, faces[gface])
+                ok &= np.einsum("ij,ij->i", fn, tn[pts]) > min_cos
+            rnd.update(t2w_max=float(dist.max()), t2w_mean=float(dist.mean()))
+            if rnd["w2t_max"] <= tol_w2t and rnd["t2w_max"] <= tol_t2w:
+                info["rounds"].append(rnd)
+                break
+            seed[faces[gface[dist > 0.5 * tol_t2w]].ravel()] = True
+            sel = np.flatnonzero(ok)
+            rows = np.repeat(np.arange(len(sel)), 3)
+            bm = sp.csr_matrix((bary[sel].ravel(), (rows, faces[gface[sel]].ravel())),
+                               shape=(len(sel), n))
+            tsel = tv[pts[sel]]
+        elif rnd["w2t_max"] <= tol_w2t:
             info["rounds"].append(rnd)
             break
+        # this round moves the vertices with large residuals and a few rings around them
+        if not seed.any():
+            info["rounds"].append(rnd)
+            break
+        act = np.flatnonzero(_dilate_vertices(seed, adj, active_rings))
+        extra = np.setdiff1d(act, queried, assume_unique=True)
+        if len(extra):  # their correspondences were measured in an earlier round; refresh
+            d_e, f_e, c_e, _ = loc.query(x[extra])
+            c_all[extra] = c_e
+            w_e = np.ones(len(extra))
+            if vn is not None:
+                cos = np.einsum("ij,ij->i", vn[extra], target.face_normals[f_e])
+                w_e[(cos <= min_cos) & (d_e > 1e-9)] = 0.0
+            w_all[extra] = w_e
+        rnd["active"] = len(act)
+        a_mat = sp.diags(w_all)
+        rhs = w_all[:, None] * c_all
+        if bm is not None:
+            w = coverage * ratio
+            a_mat = a_mat + w * (bm.T @ bm)
+            rhs = rhs + w * (bm.T @ tsel)
         if lam > 0:
-            a = a + lam * k
+            a_mat = a_mat + lam * k
             rhs = rhs + lam * (k @ (x if incremental else x0))
-        x = _spd_solve(a, rhs)
+        a_mat = a_mat.tocsr()
+        if len(act) < n:
+            # restrict to the active vertices, the others fixed
+            fixed = np.ones(n, dtype=bool)
+            fixed[act] = False
+            a_act = a_mat[act]
+            rhs_a = rhs[act] - a_act[:, fixed] @ x[fixed]
+            a_aa = a_act[:, act]
+        else:
+            a_aa, rhs_a = a_mat, rhs
+        y = _pcg_correction(a_aa, rhs_a, x[act])
+        x = x.copy()
+        x[act] = _spd_solve(a_aa, rhs_a) if y is None else y
         info["rounds"].append(rnd)
+        queried = act
+        touched = np.isin(faces, act).any(axis=1)
+        pts = np.flatnonzero(touched[prev_face])
     out = source.with_vertices(x)
     info["flipped_faces"] = None
     if project:
@@ -473,7 +654,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
 
 def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
                     max_edge: float | None = None, refine_rounds: int = 2,
-                    cover_threshold: float | None = 0.5, **options
+                    cover_threshold: float | None = 0.5, cover_rounds: int = 1, **options
                     ) -> tuple[Mesh, dict]:
     """Propagation step of method ``"shrinkwrap"``: fit ``source`` (the previous frame's wrap)
     onto ``target``.
@@ -500,6 +681,8 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         Fitting rounds after a refinement.
     cover_threshold : float or None
         See :func:`cover`; ``None`` skips the insertion.
+    cover_rounds : int
+        Rounds of :func:`cover`.
     **options
         Passed to :func:`fit_surface` (``iterations``, ``stiffness``, ``coverage``, ...).
 
@@ -507,7 +690,9 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     -------
     (Mesh, dict)
         The wrapped mesh and a report: fitting rounds, ``refined_vertices`` (vertices added),
-        ``inserted_vertices``, ``flipped_faces`` (left after untangling; 0 normally).
+        ``inserted_vertices``, ``flipped_faces`` (left after untangling; 0 normally; tested
+        exactly on the faces that turned by more than 45 degrees from the source's normals
+        or are new, which is where flips can arise).
     """
     from .remesh import subdivide_adaptive
 
@@ -516,9 +701,8 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     options.pop("project", None)
     if max_edge is None:
         ref = keyframe if keyframe is not None else source
-        e = ref.edges
-        max_edge = 2.0 * float(np.linalg.norm(ref.vertices[e[:, 0]] - ref.vertices[e[:, 1]],
-                                              axis=1).mean())
+        side = ref.vertices[np.roll(ref.faces, -1, axis=1)] - ref.vertices[ref.faces]
+        max_edge = 2.0 * float(np.linalg.norm(side, axis=-1).mean())
     fit, info = fit_surface(source, target, locator=loc, return_info=True, project=False,
                             **options)
     refined = subdivide_adaptive(fit, max_edge) if np.isfinite(max_edge) else fit
@@ -527,18 +711,25 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         opts = dict(options)
         opts["iterations"] = int(refine_rounds)
         opts.setdefault("stiffness", 0.5)
+        new = np.zeros(refined.n_vertices, dtype=bool)
+        new[fit.n_vertices:] = True
+        near = _dilate_vertices(new, _adjacency(refined.faces, refined.n_vertices), 3)
         fit, more = fit_surface(refined, target, locator=loc, return_info=True, project=False,
-                                **opts)
+                                active=near, **opts)
         info["rounds"] += more["rounds"]
     else:
         fit = refined
     _, _, c, _ = loc.query(fit.vertices)
-    fit, _ = untangle(fit.with_vertices(c), target, loc)
+    fit = fit.with_vertices(c)
+    # exact flip tests only where a face turned away from the source's normals or is new
+    ref_normals = source.vertex_normals
+    flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
+    fit, _ = untangle(fit, target, loc, flipped=flips)
+    info["inserted_vertices"] = 0
     if cover_threshold is not None and np.isfinite(cover_threshold):
-        fit, inserted = cover(fit, target, threshold=cover_threshold)
+        fit, inserted = cover(fit, target, threshold=cover_threshold, max_rounds=cover_rounds)
         info["inserted_vertices"] = len(inserted)
-        fit, info["flipped_faces"] = untangle(fit, target, loc, fixed=inserted)
-    else:
-        info["inserted_vertices"] = 0
-        info["flipped_faces"] = int(flipped_faces(fit, target, loc).sum())
+    flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
+    fixed = np.arange(fit.n_vertices - info["inserted_vertices"], fit.n_vertices)
+    fit, info["flipped_faces"] = untangle(fit, target, loc, fixed=fixed, flipped=flips)
     return fit, info
