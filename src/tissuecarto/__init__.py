@@ -7,6 +7,9 @@ from .io import read_mesh, write_mesh
 from .io.outputs import write_projection
 from .io.volumes import Volume, normalize_quantiles, read_volume, subsample
 from .mesh import Mesh
+from .moebius import moebius_step, wrap_moebius, wrap_via_cylinder, wrap_via_disk, wrap_via_sphere
+from .parametrize import (ParametrizationWarning, map_to_annulus, map_to_disk, map_to_sphere,
+                          stereographic_to_plane, stereographic_to_sphere)
 from .projection import (FlippedUVWarning, Projection, image_to_vertex_field, project,
                          rasterize_uv, vertex_field_to_image)
 from .registration import (RegistrationError, RegistrationWarning, align_by_inertia, icp,
@@ -19,6 +22,17 @@ from .uv import (cylindrical_uv, flipped_triangles, make_uv, planar_uv, repair_u
 
 __all__ = [
     "__version__",
+    "ParametrizationWarning",
+    "map_to_annulus",
+    "map_to_disk",
+    "map_to_sphere",
+    "moebius_step",
+    "stereographic_to_plane",
+    "stereographic_to_sphere",
+    "wrap_moebius",
+    "wrap_via_cylinder",
+    "wrap_via_disk",
+    "wrap_via_sphere",
     "Segmentation",
     "SegmentationError",
     "TopologyWarning",
