@@ -20,6 +20,10 @@ Example (paths are relative to the TOML file's folder)::
     direction = "forward"                  # forward | backward | both
     fidelity_threshold = 1.0               # µm; `auto` accepts a regime whose p95 distance
                                            # (both ways) is below this
+    register = "affine"                    # affine | similarity | rigid | none: registration
+                                           # before shrink-wrapping (ICP from the previous
+                                           # frame) and after a Moebius map (from its
+                                           # correspondences)
     # [[wrapping.stretch]]                 # a different regime for some frames
     # times = [5, 9]
     # regime = "moebius"
@@ -73,6 +77,7 @@ __all__ = [
 REGIMES = ("fixed", "rigid", "shrinkwrap", "moebius", "auto")
 AUTO_ORDER = ("fixed", "rigid", "shrinkwrap", "moebius")
 DIRECTIONS = ("forward", "backward", "both")
+REGISTER = ("affine", "similarity", "rigid", "none")
 
 
 @dataclass(frozen=True)
@@ -135,6 +140,7 @@ class MovieConfig:
     direction: str = "forward"
     stretches: list[Stretch] = field(default_factory=list)
     fidelity_threshold: float = 1.0
+    register: str = "affine"
     options: dict = field(default_factory=dict)
     grid: int = 512
     offsets: tuple[float, ...] = (0.0,)
@@ -365,6 +371,7 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
     regime = wr.str("regime", "shrinkwrap", REGIMES)
     direction = wr.str("direction", "forward", DIRECTIONS)
     thr = wr.float("fidelity_threshold", 1.0, positive=True)
+    register = wr.str("register", "affine", REGISTER)
     stretches = []
     st_raw = wr.get("stretch", [])
     if not isinstance(st_raw, list):
@@ -427,8 +434,8 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
         source=Path(source) if source is not None else None, times=list(times), meshes=meshes,
         images=images, voxel_size=tuple(float(v) for v in voxel) if voxel else None,
         axes=axes, keyframes=keyframes, regime=regime, direction=direction,
-        stretches=stretches, fidelity_threshold=thr, options={k: dict(v) for k, v in
-                                                              opts.items()},
+        stretches=stretches, fidelity_threshold=thr, register=register,
+        options={k: dict(v) for k, v in opts.items()},
         grid=grid, offsets=tuple(float(o) for o in offsets), channels=tuple(channels),
         normalize=normalize, quantiles=(float(q[0]), float(q[1])), order=order,
         output=resolve(folder), workers=workers, scheduler=scheduler)

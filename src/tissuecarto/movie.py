@@ -240,7 +240,8 @@ def _fidelity_score(fid: dict) -> float:
 
 def _step_options(step: Callable, regime: str, options: dict) -> dict:
     """The keyword options of a regime's step. A movie needs the keyframe's connectivity in
-    every frame, so a step's adaptive refinement (``max_edge``) is off unless asked for."""
+    every frame, so a step's adaptive refinement (``max_edge``) and vertex insertion
+    (``cover_threshold``) are off unless asked for."""
     import inspect
 
     opts = dict(options.get(regime, {}))
@@ -250,11 +251,81 @@ def _step_options(step: Callable, regime: str, options: dict) -> dict:
         sig = {}
     if "max_edge" in sig and "max_edge" not in opts:
         opts["max_edge"] = float("inf")
+    if "cover_threshold" in sig and "cover_threshold" not in opts:
+        opts["cover_threshold"] = None
     return opts
 
 
+_REGISTER_KINDS = {"affine": (True, True), "similarity": (True, False), "rigid": (False, False)}
+
+
+def _register_then_wrap(start: Mesh, target: Mesh, keyframe: Mesh, kind: str,
+                        initial: np.ndarray | None, options: dict) -> tuple[Mesh, dict]:
+    """Register ``start`` onto ``target`` (ICP from ``initial``, default the identity), then
+    shrink-wrap the registered mesh onto the target."""
+    from .propagation import _resolve
+    from .registration import register
+
+    scale, shear = _REGISTER_KINDS[kind]
+    if initial is None:  # consecutive frames: the inertia alignment nearest the identity
+        T, info = register(start, target, scale=scale, shear=shear, prealign=True,
+                           choose="minimal")
+    else:
+        T, info = register(start, target, scale=scale, shear=shear, initial=initial)
+    step, _ = _resolve("shrinkwrap")
+    wrapped, extra = step(start.transform(T), target, keyframe=keyframe,
+                          **_step_options(step, "shrinkwrap", options))
+    extra = dict(extra, registration={"kind": kind, "transform": np.asarray(T).tolist(),
+                                      "residual_mean": info.get("residual_mean")})
+    return wrapped, extra
+
+
+def _distortion_p95(mesh: Mesh, keyframe: Mesh) -> float:
+    from .metrics import area_distortion
+
+    if mesh.faces.shape != keyframe.faces.shape:
+        return float("inf")
+    d = np.abs(area_distortion(mesh, keyframe))
+    d = d[np.isfinite(d)]
+    return float(np.percentile(d, 95)) if d.size else 0.0
+
+
+def _run_regime(r: str, source: Mesh, target: Mesh, keyframe: Mesh, options: dict,
+                register: str) -> tuple[Mesh, dict]:
+    """One regime on one frame, with the movie's registration around it.
+
+    ``shrinkwrap``: register the previous frame's result onto the target (``register`` kind,
+    ICP from the identity since consecutive frames are close), then shrink-wrap.
+    ``moebius``: the Moebius map from the keyframe; then, unless ``register == 'none'``, a
+    transform fitted to its correspondences seeds an ICP of the keyframe onto the target and
+    a shrink-wrap; of the two results the one with the lower area distortion (p95 of the
+    |log2 area ratio| to the keyframe) is kept — the material moves smoothly.
+    """
+    from .propagation import _resolve
+
+    if r == "shrinkwrap" and register != "none":
+        return _register_then_wrap(source, target, keyframe, register, None, options)
+    step, _ = _resolve(r)
+    src = source if _CHAINED[r] else keyframe
+    wrapped, extra = step(src, target, keyframe=keyframe, **_step_options(step, r, options))
+    if r == "moebius" and register != "none" and wrapped.n_vertices == keyframe.n_vertices:
+        from .registration import procrustes
+
+        scale, shear = _REGISTER_KINDS[register]
+        T0 = procrustes(keyframe.vertices, wrapped.vertices, scale=scale, shear=shear)
+        alt, alt_extra = _register_then_wrap(keyframe, target, keyframe, register, T0, options)
+        d0, d1 = _distortion_p95(wrapped, keyframe), _distortion_p95(alt, keyframe)
+        extra = dict(extra, refined_by_registration=bool(d1 < d0),
+                     distortion_p95={"moebius": d0, "registered": d1})
+        if d1 < d0:
+            wrapped, extra = alt, dict(alt_extra, **{k: v for k, v in extra.items()
+                                                     if k not in alt_extra})
+    return wrapped, extra
+
+
 def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
-               options: dict | None = None, threshold: float = 1.0) -> tuple[Mesh, dict]:
+               options: dict | None = None, threshold: float = 1.0,
+               register: str = "affine") -> tuple[Mesh, dict]:
     """Wrap one frame: run the regime's step and measure the result.
 
     Parameters
@@ -270,6 +341,8 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
         Regime name -> keyword options of its step.
     threshold : float
         µm; ``auto`` accepts the first regime whose p95 distance both ways is within it.
+    register : {'affine', 'similarity', 'rigid', 'none'}
+        Registration around the shrinkwrap and moebius regimes (see :func:`_run_regime`).
 
     Returns
     -------
@@ -281,7 +354,6 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
         median and p95 of its absolute value), ``seconds``, ``step`` (the step's own report).
     """
     from .metrics import area_distortion, fidelity, flipped_uv_triangles
-    from .propagation import _resolve
 
     options = options or {}
     candidates = list(AUTO_ORDER) if regime == "auto" else [regime]
@@ -289,10 +361,8 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
     tried = {}
     t0 = time.perf_counter()
     for r in candidates:
-        step, _ = _resolve(r)
-        src = source if _CHAINED[r] else keyframe
         t1 = time.perf_counter()
-        wrapped, extra = step(src, target, keyframe=keyframe, **_step_options(step, r, options))
+        wrapped, extra = _run_regime(r, source, target, keyframe, options, register)
         fid = fidelity(wrapped, target).as_dict()
         score = _fidelity_score(fid)
         tried[r] = {"score": score, "seconds": time.perf_counter() - t1}
@@ -321,10 +391,10 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
 
 
 def _wrap_task(source: Mesh, target: Mesh, keyframe: Mesh, regime: str, options: dict,
-               threshold: float) -> tuple[Mesh, dict]:
+               threshold: float, register: str) -> tuple[Mesh, dict]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return wrap_frame(source, target, keyframe, regime, options, threshold)
+        return wrap_frame(source, target, keyframe, regime, options, threshold, register)
 
 
 # ------------------------------------------------------------------------------------ projecting
@@ -483,7 +553,8 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
                 "mesh": digests[t], "keyframe": key_digest[f.keyframe], "key_t": f.keyframe,
                 "regime": "keyframe" if t == f.keyframe else f.regime, "source": src,
                 "options": cfg.options if f.regime == "auto" else cfg.options.get(f.regime, {}),
-                "threshold": cfg.fidelity_threshold if f.regime == "auto" else None})
+                "threshold": cfg.fidelity_threshold if f.regime == "auto" else None,
+                "register": cfg.register})
         return wrap_hash[t]
 
     def paths(t: int) -> tuple[Path, Path]:
@@ -534,7 +605,7 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
         indep = [t for t in todo if t not in wrapped and frames[t].source is None]
         tasks = [(pre.keyframes[frames[t].keyframe], pre.meshes[t],
                   pre.keyframes[frames[t].keyframe], frames[t].regime, cfg.options,
-                  cfg.fidelity_threshold) for t in indep]
+                  cfg.fidelity_threshold, cfg.register) for t in indep]
         for i, (mesh, rep) in executor.run(_wrap_task, tasks):
             save_wrap(indep[i], mesh, rep)
             done["wrap"].append(indep[i])
@@ -548,7 +619,8 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
             if f.source not in wrapped:  # pragma: no cover - plan guarantees order
                 raise TissuecartoError(f"frame t={t}: its source frame {f.source} is missing")
             mesh, rep = _wrap_task(wrapped[f.source], pre.meshes[t], pre.keyframes[f.keyframe],
-                                   f.regime, cfg.options, cfg.fidelity_threshold)
+                                   f.regime, cfg.options, cfg.fidelity_threshold,
+                                   cfg.register)
             save_wrap(t, mesh, rep)
             done["wrap"].append(t)
             bar.update()

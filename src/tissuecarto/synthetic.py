@@ -54,6 +54,7 @@ __all__ = [
     "SyntheticMovie",
     "correspondence_error",
     "cylinder",
+    "egg",
     "ellipsoid",
     "icosphere",
     "keyframe_uv",
@@ -64,6 +65,7 @@ __all__ = [
     "save_ground_truth",
     "synthetic_movie",
     "uv_drift",
+    "well_mapped",
     "write_synthetic_movie",
 ]
 
@@ -108,6 +110,21 @@ def ellipsoid(semi_axes: Sequence[float] = (45.0, 25.0, 25.0), subdivisions: int
     """An ellipsoid with the given semi-axes (µm) along x, y, z, centred at the origin."""
     s = icosphere(1.0, subdivisions)
     return Mesh(s.vertices * np.asarray(semi_axes, dtype=np.float64), s.faces, name="ellipsoid")
+
+
+def egg(semi_axes: Sequence[float] = (45.0, 25.0, 19.0), taper: float = 0.25,
+        bump: float = 6.0, subdivisions: int = 5) -> Mesh:
+    """An asymmetric closed surface: an ellipsoid (semi-axes in µm along x, y, z) whose
+    cross-section widens by ``taper`` from the -x to the +x end, with a Gaussian bump of
+    height ``bump`` µm on the +y side near +x. No rotation maps it onto itself, so the
+    orientation of every frame is unambiguous (unlike an ellipsoid's)."""
+    s = icosphere(1.0, subdivisions)
+    v = s.vertices * np.asarray(semi_axes, dtype=np.float64)
+    v[:, 1:] *= (1.0 + taper * v[:, 0] / semi_axes[0])[:, None]
+    n = s.vertices  # unit sphere normals as bump direction
+    w = np.exp(-((s.vertices - np.array([0.45, 0.89, 0.0])) ** 2).sum(1) / (2 * 0.25**2))
+    v += bump * w[:, None] * n
+    return Mesh(v, s.faces, name="egg")
 
 
 def cylinder(radius: float = 20.0, length: float = 90.0, resolution: float = 1.5) -> Mesh:
@@ -162,11 +179,13 @@ def _base_surface(shape: str | Mesh) -> Mesh:
         return icosphere(30.0, 5)
     if shape == "ellipsoid":
         return ellipsoid()
+    if shape == "egg":
+        return egg()
     if shape == "cylinder":
         return cylinder()
     if shape in ("plane", "plane_patch"):
         return plane_patch()
-    raise ValueError(f"shape must be 'sphere', 'ellipsoid', 'cylinder', 'plane' or a Mesh, "
+    raise ValueError(f"shape must be 'sphere', 'ellipsoid', 'egg', 'cylinder', 'plane' or a Mesh, "
                      f"got {shape!r}")
 
 
@@ -255,9 +274,16 @@ PRESETS: dict[str, tuple[Deformation, ...]] = {
     # moderate: what frame-to-frame shrink-wrapping handles
     "moderate": (Growth((1.12, 1.06, 1.06)), Constriction(0.0, 9.0, 0.18),
                  Rigid(axis=(0.0, 0.0, 1.0), angle=6.0, translation=(3.0, 2.0, 0.0))),
-    # large: needs a map through a canonical domain (Moebius regime)
-    "large": (Growth((1.3, 1.1, 1.1)), Constriction(-10.0, 8.0, 0.5), Bend(1.0 / 70.0),
-              Rigid(axis=(0.2, 1.0, 0.3), angle=50.0, translation=(6.0, -4.0, 5.0))),
+    # large: beyond frame-to-frame fitting (a large turn, growth, a deep constriction)
+    "large": (Growth((1.3, 1.3, 1.3)), Constriction(-10.0, 8.0, 0.4),
+              Rigid(axis=(0.2, 1.0, 0.3), angle=120.0, translation=(15.0, -10.0, 8.0))),
+    # large with bending: the material slides along the surface relative to any similarity
+    "large_bend": (Growth((1.3, 1.3, 1.3)), Bend(1.0 / 90.0),
+                   Rigid(axis=(0.2, 1.0, 0.3), angle=120.0, translation=(15.0, -10.0, 8.0))),
+    # large and far from conformal: anisotropic growth and a deep constriction
+    "large_anisotropic": (Growth((1.3, 1.1, 1.1)), Constriction(-10.0, 8.0, 0.5),
+                          Bend(1.0 / 70.0),
+                          Rigid(axis=(0.2, 1.0, 0.3), angle=50.0, translation=(6.0, -4.0, 5.0))),
 }
 
 
@@ -845,3 +871,26 @@ normalize = "quantiles"
 folder = "out"
 """
     return atomic_write_text(folder / "movie.toml", text)
+
+
+def well_mapped(material: MaterialPoints, movie: SyntheticMovie, keyframe: Mesh,
+                key_index: int = 0, max_stretch: float = 2.0) -> np.ndarray:
+    """(n,) bool: material points where the keyframe's UV map is well conditioned.
+
+    A map from a closed surface to a rectangle is singular somewhere (the poles of a
+    cylindrical or spherical map), and there one µm on the surface spans many pixels, so a
+    pixel drift is not a measure of the wrap. A point is kept where the UV scale of the
+    keyframe face it falls in, ``sqrt(uv area / surface area)``, is at most ``max_stretch``
+    times the area-weighted median scale over the mesh.
+    """
+    from .geometry import signed_areas_2d
+
+    pts = movie.positions(material, key_index)
+    _, face, _, _ = SurfaceLocator(keyframe.vertices, keyframe.faces).query(pts)
+    a3 = keyframe.face_areas
+    a2 = np.abs(signed_areas_2d(keyframe.uv, keyframe.uv_faces))
+    scale = np.sqrt(a2 / np.maximum(a3, 1e-300))
+    order = np.argsort(scale)
+    cum = np.cumsum(a3[order])
+    median = scale[order][np.searchsorted(cum, cum[-1] / 2)]
+    return scale[np.asarray(face)] <= max_stretch * median
