@@ -284,8 +284,14 @@ def test_icp_affine_recovers_shear(gut):
     T[:3, :3] = A
     T[:3, 3] = (4, 0, -2)
     tgt = apply(T, gut.vertices)
-    est, _rep = icp(gut.vertices, tgt, shear=True, n_samples=None)
+    est, rep_pp = icp(gut.vertices, tgt, shear=True, n_samples=None)
     np.testing.assert_allclose(est, T, atol=1e-6)
+    n = gut.vertex_normals @ np.linalg.inv(A)  # normals map by the inverse transpose
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    est_pl, rep_pl = icp(gut.vertices, tgt, shear=True, n_samples=None, point_to_plane=True,
+                         target_normals=n)
+    np.testing.assert_allclose(est_pl, T, atol=1e-6)
+    assert rep_pl["iterations"] < rep_pp["iterations"]
 
 
 def test_icp_sampling_is_seeded(gut):

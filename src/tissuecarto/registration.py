@@ -481,22 +481,35 @@ def _estimate_normals(points: np.ndarray, tree: cKDTree, k: int = 12) -> np.ndar
 
 
 def _point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray, w: np.ndarray,
-                         scale: bool) -> np.ndarray:
-    """Linearized point-to-plane update (4x4, applied after the current transform)."""
+                         scale: bool, shear: bool = False) -> np.ndarray:
+    """Point-to-plane update (4x4, applied after the current transform).
+
+    Rigid or similarity: one Gauss-Newton step in a small rotation vector, translation and log
+    scale. Affine (``shear``): the update ``p -> c + (I + D)(p - c) + t`` is affine in
+    ``(D, t)``, so the least-squares problem for fixed matches is solved exactly.
+    """
     c = w @ p
     d = p - c
-    cols = [np.cross(d, n), n]
-    if scale:
-        cols.append(np.einsum("ij,ij->i", n, d)[:, None])
-    J = np.hstack(cols)
+    if shear:
+        J = np.hstack([(n[:, :, None] * d[:, None, :]).reshape(len(p), 9), n])
+    else:
+        cols = [np.cross(d, n), n]
+        if scale:
+            cols.append(np.einsum("ij,ij->i", n, d)[:, None])
+        J = np.hstack(cols)
     r = np.einsum("ij,ij->i", n, q - p)
-    # normal equations of the small (6 or 7 unknowns) weighted least-squares problem, with the
-    # columns scaled to unit norm for conditioning
+    # normal equations of the small (6, 7 or 12 unknowns) weighted least-squares problem,
+    # columns scaled to unit norm; a tiny ridge keeps directions the planes do not see (sliding
+    # along a surface of revolution) at zero instead of letting them run off
     Jw = J * w[:, None]
     A = Jw.T @ J
     b = Jw.T @ r
     d_ = np.sqrt(np.maximum(np.diag(A), 1e-300))
-    x = np.linalg.lstsq(A / np.outer(d_, d_), b / d_, rcond=1e-12)[0] / d_
+    An = A / np.outer(d_, d_) + 1e-9 * np.eye(len(A))
+    x = np.linalg.solve(An, b / d_) / d_
+    if shear:
+        L = np.eye(3) + x[:9].reshape(3, 3)
+        return _affine(L, c + x[9:] - L @ c)
     R = _rotvec(x[:3])
     s = float(np.exp(x[6])) if scale else 1.0
     L = s * R
@@ -534,8 +547,7 @@ def icp(source_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarray | No
         Number of source points used (drawn once, without replacement, with ``seed``); all if
         None or larger than the source.
     point_to_plane : bool
-        Minimize point-to-plane instead of point-to-point distances (rigid or similarity; with
-        ``shear`` the affine fit stays point to point).
+        Minimize point-to-plane instead of point-to-point distances.
     trim : float, optional
         Fraction in [0, 1) of the worst matches ignored at each iteration, for robustness
         against parts of one surface that have no partner in the other.
@@ -576,7 +588,7 @@ def icp(source_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarray | No
         sample = src[rng.choice(len(src), size=max(int(n_samples), 4), replace=False)]
     else:
         sample = src
-    use_plane = point_to_plane and not shear
+    use_plane = point_to_plane
     normals = None
     if use_plane:
         if target_normals is None:
@@ -633,7 +645,8 @@ def icp(source_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarray | No
         matched = tgt[idx[keep]]
         if use_plane:
             w = np.full(len(dk), 1.0 / len(dk))
-            T_new = _point_to_plane_step(moved[keep], matched, normals[idx[keep]], w, scale) @ T
+            T_new = _point_to_plane_step(moved[keep], matched, normals[idx[keep]], w, scale,
+                                         shear) @ T
         elif shear:
             T_new = _affine_fit(sample[keep], matched, None)
         else:
