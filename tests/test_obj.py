@@ -219,6 +219,21 @@ def test_round_trip_random_values_bit_exact(tmp_path):
     assert_same_mesh(back, m)
 
 
+def test_extreme_values_round_trip_and_precision_option(tmp_path):
+    v = np.array([[1e-300, -5e-324, 1.7976931348623157e308], [0.0, -0.0, 1e16],
+                  [123456789012345678.0, 1e-7, -2.5]])
+    m = Mesh(v, [[0, 1, 2]])
+    back = read_mesh(write_mesh(m, tmp_path / "x.obj"))
+    np.testing.assert_array_equal(back.vertices, v)
+    assert np.signbit(back.vertices[1, 1])  # -0.0 kept
+    p = write_mesh(Mesh(np.pi * np.eye(3), [[0, 1, 2]]), tmp_path / "p.obj")
+    q = obj.write_obj(Mesh(np.pi * np.eye(3), [[0, 1, 2]]), tmp_path / "q.obj", precision=6)
+    assert "v 3.14159 0 0" in q.read_text() and "3.141592653589793" in p.read_text()
+    with pytest.raises(ValueError, match="NaN"):
+        write_mesh(Mesh(np.full((3, 3), np.nan), [[0, 1, 2]]), tmp_path / "nan.obj")
+    assert not (tmp_path / "nan.obj").exists()
+
+
 def test_write_is_atomic_and_leaves_no_temporary_files(tmp_path):
     m = midgut_mesh(1)
     write_mesh(m, tmp_path / "x.obj")
@@ -471,7 +486,7 @@ def test_random_bytes_never_crash(data):
 def test_fast_path_has_no_python_loop_over_lines():
     # a file of 20k vertices and 40k faces goes through the vectorized path (no fallback)
     m = cylindrical_uv(midgut_mesh(5))
-    data = b"".join(obj._fmt_rows("v", m.vertices, "%.17g").splitlines(True))
+    data = obj._float_rows("v", m.vertices, None)
     assert data.count(b"\n") == m.n_vertices
     _parse_fast(data + b"f 1 2 3\n")
 

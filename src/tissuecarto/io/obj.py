@@ -471,41 +471,62 @@ def _validate(v, vt, vn, fv, ft, fn, data, path):
 
 
 # ------------------------------------------------------------------ writer
-def _fmt_rows(prefix: str, arr: np.ndarray, fmt: str) -> bytes:
+try:  # shortest round-trip float formatting in compiled code (much faster than "%r" % ...)
+    import orjson as _orjson
+except ImportError:  # pragma: no cover - orjson is a core dependency
+    _orjson = None
+
+
+def _float_rows(prefix: str, arr: np.ndarray, precision: int | None) -> bytes:
+    """Rows ``prefix x y ...`` of a float array; shortest exact digits when precision is None."""
     if len(arr) == 0:
         return b""
-    cols = arr.shape[1]
-    row = prefix + (" " + fmt) * cols + "\n"
+    if precision is None and _orjson is not None:
+        # JSON text of the array, "[[x,y,z],[x,y,z]]", with the shortest digits that read back
+        # to the same float64, turned into OBJ rows by two replacements
+        js = _orjson.dumps(np.ascontiguousarray(arr, dtype=np.float64),
+                           option=_orjson.OPT_SERIALIZE_NUMPY)
+        key = prefix.encode("ascii")
+        body = js[2:-2].replace(b"],[", b"\n" + key + b" ").replace(b",", b" ")
+        return key + b" " + body + b"\n"
+    fmt = "%r" if precision is None else f"%.{int(precision)}g"
+    row = prefix + (" " + fmt) * arr.shape[1] + "\n"
     return ((row * len(arr)) % tuple(arr.ravel().tolist())).encode("ascii")
 
 
 def _int_rows(prefix: bytes, cols: np.ndarray, seps: list[bytes]) -> bytes:
-    """Format rows of positive integers without Python work per number.
+    """Format rows of non-negative integers without Python work per number.
 
     ``cols`` (r, k) int64 >= 0; ``seps`` the k separators written before each number (the
-    first follows ``prefix``); every row ends with a newline. Digits go into a fixed-width byte
-    matrix whose unused (leading) positions are 0 bytes, which are dropped at the end.
+    first follows ``prefix``); every row ends with a newline. The digits of every value come
+    from a lookup table of the values' decimal strings (0 bytes pad them to a fixed width);
+    rows are assembled in a fixed-width byte matrix whose padding is dropped at the end.
     """
     r, k = cols.shape
     if r == 0:
         return b""
-    width = max(len(str(int(cols.max()))), 1)
+    top = int(cols.max())
+    width = len(str(top))
+    vals = np.arange(top + 1, dtype=np.int64)
     pw = 10 ** np.arange(width - 1, -1, -1, dtype=np.int64)
-    digits = ((cols[:, :, None] // pw) % 10).astype(np.uint8) + np.uint8(48)
-    digits[(cols[:, :, None] < pw) & (pw > 1)] = 0  # leading zeros (a lone 0 stays)
-    seg = [np.frombuffer(prefix + seps[0], np.uint8)]
-    pieces = [np.broadcast_to(seg[0], (r, len(seg[0])))]
-    for j in range(k):  # columns of a row: a handful
-        if j:
-            s = np.frombuffer(seps[j], np.uint8)
-            pieces.append(np.broadcast_to(s, (r, len(s))))
-        pieces.append(digits[:, j])
-    pieces.append(np.full((r, 1), _NL, np.uint8))
-    mat = np.concatenate(pieces, axis=1).ravel()
-    return mat[mat != 0].tobytes()
+    table = ((vals[:, None] // pw) % 10).astype(np.uint8) + np.uint8(48)
+    table[(vals[:, None] < pw) & (pw > 1)] = 0  # no leading zeros (a lone 0 stays)
+    seps = [prefix + seps[0]] + list(seps[1:])
+    total = sum(len(x) for x in seps) + k * width + 1
+    mat = np.zeros((r, total), dtype=np.uint8)
+    off = 0
+    for j in range(k):  # the columns of a row: a handful
+        sep = np.frombuffer(seps[j], dtype=np.uint8)
+        mat[:, off:off + len(sep)] = sep
+        off += len(sep)
+        mat[:, off:off + width] = table[cols[:, j]]
+        off += width
+    mat[:, off] = _NL
+    flat = mat.ravel()
+    return flat[flat != 0].tobytes()
 
 
-def write_obj(mesh: Mesh, path: str | os.PathLike, precision: int = 17) -> Path:
+def write_obj(mesh: Mesh, path: str | os.PathLike, precision: int | None = None) -> Path:
     """Write a mesh to OBJ (1-based indices, counter-clockwise faces, as Blender expects).
 
     Parameters
@@ -515,26 +536,33 @@ def write_obj(mesh: Mesh, path: str | os.PathLike, precision: int = 17) -> Path:
         UV vertices, ``f v/vt``), file normals as ``vn`` (``f v//vn`` or ``f v/vt/vn``).
     path : path-like
         Output file; written atomically (temporary file, then rename).
-    precision : int
-        Significant digits of coordinates; the default 17 makes a read-back give
-        bit-identical float64 arrays.
+    precision : int, optional
+        Significant digits of coordinates. Default: the shortest decimal form of each value
+        that reads back to the identical float64 (so read -> write -> read is bit-exact).
 
     Returns
     -------
     Path
+
+    Raises
+    ------
+    ValueError
+        If coordinates contain NaN or infinity (OBJ cannot store them).
     """
     path = Path(path)
-    fmt = f"%.{int(precision)}g"
+    for what, arr in (("vertices", mesh.vertices), ("uv", mesh.uv), ("normals", mesh.normals)):
+        if arr is not None and not np.all(np.isfinite(arr)):
+            raise ValueError(f"cannot write {path}: mesh {what} contain NaN or infinite values")
     parts = [f"# tissuecarto OBJ: {mesh.n_vertices} vertices, {mesh.n_faces} faces\n"
              .encode("ascii")]
     if mesh.name:
         name = "".join(ch if ch.isascii() and ch.isprintable() else "_" for ch in mesh.name)
         parts.append(f"o {name}\n".encode("ascii"))
-    parts.append(_fmt_rows("v", mesh.vertices, fmt))
+    parts.append(_float_rows("v", mesh.vertices, precision))
     if mesh.uv is not None:
-        parts.append(_fmt_rows("vt", mesh.uv, fmt))
+        parts.append(_float_rows("vt", mesh.uv, precision))
     if mesh.normals is not None:
-        parts.append(_fmt_rows("vn", mesh.normals, fmt))
+        parts.append(_float_rows("vn", mesh.normals, precision))
     f = mesh.faces + 1
     if mesh.uv is not None and mesh.normals is not None:
         cols = np.stack([f, mesh.uv_faces + 1, mesh.normal_faces + 1], axis=2).reshape(-1, 9)

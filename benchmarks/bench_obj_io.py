@@ -1,0 +1,127 @@
+"""Benchmark: OBJ read and write of a midgut mesh with a UV map, side by side with the reference.
+
+The full-resolution midgut mesh (../shared/data/midgut/mesh_01.obj: 20212 vertices, 40420
+faces; the embedded 5k-vertex copy when ../shared is absent) gets a cylindrical UV map with a
+seam (``tissuecarto.uv.cylindrical_uv``) and is written with ``write_mesh`` (17 significant
+digits, bit-exact round trip). Prints the median wall-clock and CPU time of ``read_mesh`` and
+``write_mesh`` over repeats, for the file with UVs and for the original file without UVs, the
+targets (read <= 0.05 s, write <= 0.1 s), and, when the reference venv (/work/refvenv with
+blender-tissue-cartography 0.0.5) exists, the reference's ``ObjMesh.read_obj`` on the same
+files and the ratios. The machine is shared: the load average is printed; compare runs made
+at low load.
+
+Run:  .venv/bin/python benchmarks/bench_obj_io.py [--repeats 15] [--no-reference]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tissuecarto import read_mesh, write_mesh
+from tissuecarto.datasets import midgut_mesh
+from tissuecarto.uv import cylindrical_uv
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "midgut" / "mesh_01.obj"
+REFVENV = Path("/work/refvenv/bin/python")
+
+REF_SCRIPT = r"""
+import sys, time, statistics
+from blender_tissue_cartography import mesh as tcmesh
+for path in sys.argv[2:]:
+    ts = []
+    for _ in range(int(sys.argv[1])):
+        t = time.perf_counter()
+        m = tcmesh.ObjMesh.read_obj(path)
+        ts.append(time.perf_counter() - t)
+    print(path, statistics.median(ts), len(m.vertices), len(m.faces))
+"""
+
+
+def timed(fn, repeats: int) -> tuple[float, float]:
+    """Median wall-clock and CPU seconds of ``fn()`` over ``repeats`` calls (after one warm-up)."""
+    fn()
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return statistics.median(wall), statistics.median(cpu)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--no-reference", action="store_true")
+    args = ap.parse_args()
+
+    if SHARED.exists():
+        plain_path = SHARED
+        mesh = read_mesh(SHARED)
+    else:
+        print("../shared absent: using the embedded 5k-vertex midgut frame")
+        mesh = midgut_mesh(1)
+        plain_path = None
+    mesh_uv = cylindrical_uv(mesh)
+    print(f"load average: {os.getloadavg()[0]:.2f} (1 min) on {os.cpu_count()} CPUs")
+    print(f"mesh: {mesh.n_vertices} vertices, {mesh.n_faces} faces; with UV: {len(mesh_uv.uv)} "
+          f"UV vertices, {len(mesh_uv.seam_edges())} seam edges")
+    with tempfile.TemporaryDirectory() as tmp:
+        uv_path = Path(tmp) / "midgut_uv.obj"
+        write_mesh(mesh_uv, uv_path)
+        if plain_path is None:
+            plain_path = Path(tmp) / "midgut.obj"
+            write_mesh(mesh, plain_path)
+        back = read_mesh(uv_path)
+        exact = all(np.array_equal(getattr(back, f), getattr(mesh_uv, f))
+                    for f in ("vertices", "faces", "uv", "uv_faces"))
+        rows = []
+        r_uv = timed(lambda: read_mesh(uv_path), args.repeats)
+        rows.append(("read  OBJ with UVs", r_uv, 0.05))
+        r_plain = timed(lambda: read_mesh(plain_path), args.repeats)
+        rows.append(("read  OBJ without UVs", r_plain, None))
+        out = Path(tmp) / "out.obj"
+        w_uv = timed(lambda: write_mesh(mesh_uv, out), args.repeats)
+        rows.append(("write OBJ with UVs", w_uv, 0.1))
+        w_plain = timed(lambda: write_mesh(mesh, out), args.repeats)
+        rows.append(("write OBJ without UVs", w_plain, None))
+        print(f"file with UVs: {uv_path.stat().st_size / 1e6:.2f} MB; round trip bit-exact: "
+              f"{exact}")
+        print(f"{'tissuecarto':24s} {'median wall':>12s} {'median CPU':>11s}  target")
+        for name, (w, c), target in rows:
+            tgt = f"<= {target:.2f} s {'ok' if w <= target else 'MISSED'}" if target else ""
+            print(f"{name:24s} {w * 1e3:9.1f} ms {c * 1e3:8.1f} ms  {tgt}")
+
+        if args.no_reference or not REFVENV.exists():
+            print("reference: skipped" + ("" if args.no_reference else f" ({REFVENV} absent)"))
+            return 0
+        res = subprocess.run([str(REFVENV), "-c", REF_SCRIPT, str(max(3, args.repeats // 3)),
+                              str(uv_path), str(plain_path)], check=False, capture_output=True,
+                             text=True,
+                             timeout=900)
+        if res.returncode != 0:
+            print("reference failed:", res.stderr.strip().splitlines()[-1:])
+            return 0
+        ref = {}
+        for line in res.stdout.strip().splitlines():
+            p, t = line.split()[:2]
+            ref[p] = float(t)
+        print(f"{'reference ObjMesh.read_obj':28s} {'median wall':>12s}  ratio ref/ours")
+        for label, p, ours in (("with UVs", uv_path, r_uv[0]), ("without UVs", plain_path,
+                                                                  r_plain[0])):
+            t = ref[str(p)]
+            print(f"  {label:26s} {t * 1e3:9.1f} ms  {t / ours:6.1f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
