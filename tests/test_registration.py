@@ -457,3 +457,22 @@ def test_no_warnings_on_clean_registration(gut):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         register(gut, midgut_mesh(2))
+
+
+def test_inertia_minimal_follows_swapped_axis_order():
+    # two close moments whose order swaps between source and target (a slightly squashed
+    # cross-section that becomes slightly stretched): the minimal choice must not turn by 90°
+    m = ellipsoid_mesh((4.0, 1.5, 1.4), level=3)
+    tgt = m.vertices * [1.0, 0.93, 1.07]
+    _, info = align_by_inertia(m.vertices, tgt, scale=False, choose="minimal", return_info=True)
+    assert info["kind"] == "distinct" and info["n_candidates"] == 8
+    assert info["rotation_angle_deg"] < 1e-6
+
+
+def test_inertia_gaps_are_relative_to_each_set(gut):
+    # a tiny source and a large target: the source's own gaps decide, not the target's scale
+    v = gut.vertices - gut.vertices.mean(0)
+    R = Rotation.random(random_state=21).as_matrix()
+    T, info = align_by_inertia(1e-3 * v, 1e3 * v @ R.T, return_info=True)
+    assert info["kind"] == "distinct"
+    np.testing.assert_allclose(apply(T, 1e-3 * v), 1e3 * v @ R.T, atol=1e-6 * 1e3)

@@ -232,8 +232,7 @@ def _sym_sqrt(V: np.ndarray, lam: np.ndarray, power: float) -> np.ndarray:
 def _inertia_candidates(lam_s, Vs, lam_t, Vt, degenerate_tol: float, order_tol: float,
                         choose: str, n_grid: int):
     """Proper world rotations R that map the source principal frame onto the target's."""
-    top = max(lam_s[-1], lam_t[-1])
-    gaps = np.minimum(np.diff(lam_s), np.diff(lam_t)) / top
+    gaps = np.minimum(np.diff(lam_s) / lam_s[-1], np.diff(lam_t) / lam_t[-1])
     degenerate = gaps < degenerate_tol
     if degenerate.all():
         kind = "isotropic"
@@ -254,7 +253,7 @@ def _inertia_candidates(lam_s, Vs, lam_t, Vt, degenerate_tol: float, order_tol: 
     else:
         kind = "distinct"
         Qs = _SIGN_FLIPS
-        if choose == "best" and gaps.min() < order_tol:
+        if gaps.min() < order_tol:
             # axes whose moments are close may swap places: allow the signed permutations
             # that only exchange axes within such a cluster
             cluster = np.concatenate([[0], np.cumsum(gaps >= order_tol)])
@@ -298,8 +297,9 @@ def align_by_inertia(source_pts: np.ndarray, target_pts: np.ndarray, scale: bool
         (a body of revolution) rotations about the remaining axis are tested, for all three
         equal (a sphere, a cube) a grid of ``n_grid`` rotations of SO(3).
     order_tol : float
-        Relative gap below which the order of the axes might differ between the two sets; then
-        all 24 axis permutations with signs are tested instead of the 4 sign flips.
+        Relative gap below which the order of two axes might differ between the two sets; then
+        the signed permutations exchanging such axes are tested too (up to 24 instead of the 4
+        sign flips).
     n_grid : int
         Number of rotations tested for fully degenerate moments.
     return_info : bool
