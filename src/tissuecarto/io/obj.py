@@ -247,13 +247,11 @@ def _face_block(block: tuple[bytes, int], before, nv: int, nvt: int, nvn: int):
         raise _Fallback
     c = b" " + b"/" * per
     if blk.translate(None, _DIGITS_I) == (b"f" + c * 3 + b"\n") * n:  # triangles, canonical
+        # An empty index field needs no search: every gap between separators holds at most
+        # one number (a minus only starts a field, checked below), so an empty field shows up
+        # as a short count of numbers. In "v//vn" files every corner must have its "//".
         corners = None
-        if per and (b" /" in blk or b"/ " in blk or b"/\n" in blk):
-            raise _Fallback  # an empty index field
-        if double:
-            if blk.count(b"//") != 3 * n:
-                raise _Fallback
-        elif b"//" in blk:
+        if double and blk.count(b"//") != 3 * n:
             raise _Fallback
     else:
         corners = _general_face_layout(blk, n, per, double)
