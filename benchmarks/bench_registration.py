@@ -179,6 +179,13 @@ def main(argv=None) -> int:
             s += f"   ours worse on {int(np.sum(rows[:, 0] > rows[:, 2] + 1e-9))} of {len(rows)}"
         print(s)
 
+    d_aff = []
+    for i in range(len(frames) - 1):
+        _, rep = register(frames[i], frames[i + 1], shear=True, residual="surface")
+        d_aff.append(rep["residual_mean"])
+    print(f"  ours shear=True (affine; the reference's ICP has no affine mode): median mean "
+          f"distance {np.median(d_aff):.4f} µm, max {max(d_aff):.4f} µm")
+
     # 3. speed -------------------------------------------------------------------------
     print(f"\n3. speed: register, median of {args.repeats} runs (load {os.getloadavg()[0]:.2f})")
     speed_cases = [("frame 1 -> 2", frames[0], frames[1], True),
