@@ -2,8 +2,8 @@
 
 The full-resolution midgut mesh (../shared/data/midgut/mesh_01.obj: 20212 vertices, 40420
 faces; the embedded 5k-vertex copy when ../shared is absent) gets a cylindrical UV map with a
-seam (``tissuecarto.uv.cylindrical_uv``) and is written with ``write_mesh`` (17 significant
-digits, bit-exact round trip). Prints the median wall-clock and CPU time of ``read_mesh`` and
+seam (``tissuecarto.uv.cylindrical_uv``) and is written with ``write_mesh`` (shortest digits
+that read back bit-exactly). Prints the median wall-clock and CPU time of ``read_mesh`` and
 ``write_mesh`` over repeats, for the file with UVs and for the original file without UVs, the
 targets (read <= 0.05 s, write <= 0.1 s), and, when the reference venv (/work/refvenv with
 blender-tissue-cartography 0.0.5) exists, the reference's ``ObjMesh.read_obj`` on the same
