@@ -542,7 +542,10 @@ def icp(source_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarray | No
         Upper bound on the number of updates.
     tolerance : float
         Stop when the mean match distance changes by less than ``tolerance`` times itself
-        (relative), or drops below ``tolerance`` times 1e-6 of the target's extent.
+        (relative), or repeats its value of two iterations before (a two-cycle between two
+        sets of matches; the better transform is kept), or an update moves the corners of the
+        sample's bounding box by less than ``tolerance`` times the target's extent, or the
+        distance drops below ``tolerance`` times 1e-6 of that extent.
     n_samples : int or None
         Number of source points used (drawn once, without replacement, with ``seed``); all if
         None or larger than the source.
