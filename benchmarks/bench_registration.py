@@ -200,7 +200,7 @@ def main(argv=None) -> int:
         for _ in range(args.repeats):
             a2, b2 = a.replace(), b.replace()  # new Mesh objects: no cached properties
             t0, c0 = time.perf_counter(), time.process_time()
-            register(a2, b2, scale=sc, residual=None)
+            register(a2, b2, scale=sc)  # defaults, incl. the vertex residual
             ts.append(time.perf_counter() - t0)
             cs.append(time.process_time() - c0)
         print(f"  ours  {name:36s} {a.n_vertices}->{b.n_vertices} vertices: "
