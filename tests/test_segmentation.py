@@ -332,3 +332,32 @@ def test_cli_segment_user_errors(tmp_path, capsys):
     code = main(["segment", str(p), "--out", str(tmp_path / "o"), "--pattern", "mesh.obj"])
     assert code == 2
     assert "--pattern" in capsys.readouterr().err
+
+
+def test_seeding_tracks_the_object_when_a_brighter_larger_one_appears():
+    vs = (1.0, 1.0, 1.0)
+    shape = (50, 50, 90)
+    tracked = _ball(shape, (25, 25, 20), 9.0, vs)
+    other = _ball(shape, (25, 25, 65), 14.0, vs)
+    rng = np.random.default_rng(0)
+    f0 = ndi.gaussian_filter(tracked.astype(float), 1.0) + 0.05 * rng.standard_normal(shape)
+    f1 = ndi.gaussian_filter((tracked | other).astype(float), 1.0) \
+        + 0.05 * rng.standard_normal(shape)
+    s0 = segment_frame(f0, vs)
+    fresh = segment_frame(f1, vs)  # threshold init: the largest bright region, the newcomer
+    seeded = segment_frame(f1, vs, init=s0)
+    assert fresh.mask[25, 25, 65] and not fresh.mask[25, 25, 20]
+    assert seeded.mask[25, 25, 20] and not seeded.mask[25, 25, 65]
+    mesh = mesh_from_segmentation(seeded, edge_length=2.0)
+    r = np.linalg.norm(mesh.vertices - [25.0, 25.0, 20.0], axis=1)
+    assert np.percentile(np.abs(r - 9.0), 95) < 1.0
+
+
+def test_converged_result_does_not_depend_on_the_init(solid_movie):
+    movie, vols = solid_movie
+    vs = movie.voxel_size
+    a = segment_frame(vols[1], vs, init="threshold")
+    b = segment_frame(vols[1], vs, init="ellipsoid")
+    c = segment_frame(vols[1], vs, init=segment_frame(vols[0], vs))
+    for other in (b, c):
+        assert np.count_nonzero(a.mask != other.mask) < 1e-3 * a.mask.sum()

@@ -436,7 +436,7 @@ def segment_frame(volume, voxel_size=None, *, init="threshold", method: Method =
                   smoothing: int = 1, lambda1: float = 1.0, lambda2: float = 1.0,
                   balloon: float | None = None, threshold: float | None = None,
                   ellipsoid: tuple | None = None, sigma: float = 1.0, tol: float = 0.002,
-                  patience: int = 2, max_voxels: int | None = 2_000_000, refine: bool = True,
+                  patience: int = 2, max_voxels: int | None = 1_000_000, refine: bool = True,
                   seed_margin: float | None = None) -> Segmentation:
     """Segment one volume with a morphological active contour of scikit-image.
 
@@ -565,6 +565,13 @@ def segment_frame(volume, voxel_size=None, *, init="threshold", method: Method =
             f"normalization")
     c1 = float(work[u].mean())
     c0 = float(work[~u].mean())
+    if method == "chan_vese" and monitor.prev2 is not None:
+        # a converged level set may flicker between the two smoothing operators' results;
+        # decide the flickering voxels by the region test instead of by the stopping parity
+        flick = monitor.prev2.astype(bool) != u
+        if np.any(flick):
+            w = work[flick]
+            u[flick] = lambda1 * (w - c1) ** 2 < lambda2 * (w - c0) ** 2
 
     mask = _upsample_mask(u, factors, shape)
     if mask is u:

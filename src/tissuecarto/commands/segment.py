@@ -40,7 +40,7 @@ def register(subparsers) -> None:
                    help="quantile normalization shared by the movie (default), per frame, none")
     p.add_argument("--max-iter", type=int, default=200, help="most iterations per frame")
     p.add_argument("--smoothing", type=int, default=1, help="smoothing steps per iteration")
-    p.add_argument("--max-voxels", type=int, default=2_000_000,
+    p.add_argument("--max-voxels", type=int, default=1_000_000,
                    help="working-grid budget (larger volumes are block-averaged)")
     p.add_argument("--edge-length", type=float, default=None, metavar="UM",
                    help="target edge length of the meshes in µm (default 2 voxel sides)")
