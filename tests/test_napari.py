@@ -118,13 +118,23 @@ def _gui_skip_reason() -> str | None:
 
 @pytest.fixture
 def viewer(request):
+    """A shown napari viewer on the (virtual) display, closed after the test.
+
+    Made here rather than by napari's ``make_napari_viewer``: the suite runs with
+    ``-p no:napari`` so that napari's autouse fixtures stay out of the other test modules.
+    """
     reason = _gui_skip_reason()
     if reason:
         pytest.skip(reason)
-    make_napari_viewer = request.getfixturevalue("make_napari_viewer")
-    v = make_napari_viewer(show=True)
+    request.getfixturevalue("qtbot")  # pytest-qt's QApplication, reused by napari
+    import napari
+    from napari._qt.qthreading import wait_for_workers_to_quit
+
+    v = napari.Viewer(show=True)
     v.window._qt_window.resize(1100, 720)
-    return v
+    yield v
+    wait_for_workers_to_quit(10_000)
+    v.close()
 
 
 @pytest.fixture
@@ -316,6 +326,44 @@ def test_run_folder_errors_name_the_problem(tmp_path, run_folder):
         read_movie_run(tmp_path)
 
 
+def test_reads_the_folder_that_movie_run_writes(tmp_path, keyframe):
+    """End to end with the movie pipeline: `movie run` on 3 frames, then our layers."""
+    movie = pytest.importorskip("tissuecarto.movie")
+    from tissuecarto.config import load_config
+
+    shape = (42, 104, 56)
+    vol = _shell_volume(keyframe, shape, VOXEL)
+    write_mesh(keyframe, tmp_path / "key.obj")
+    for i in range(3):
+        write_mesh(keyframe.without_uv().with_vertices(keyframe.vertices + i * SHIFT),
+                   tmp_path / f"mesh_{i:04d}.obj")
+        tifffile.imwrite(tmp_path / f"vol_{i:04d}.tif", np.roll(vol, 2 * i, axis=1),
+                         imagej=True, metadata={"axes": "ZYX"})
+    (tmp_path / "movie.toml").write_text(
+        '[frames]\nmesh = "mesh_{t:04d}.obj"\nimage = "vol_{t:04d}.tif"\ntimes = [0, 2]\n'
+        f"voxel_size = {list(VOXEL)}\n"
+        '[[keyframes]]\nt = 0\nmesh = "key.obj"\n[wrapping]\nregime = "rigid"\n'
+        f"[projection]\ngrid = 32\noffsets = {list(OFFSETS)}\n"
+        '[output]\nfolder = "out"\n[run]\nworkers = 1\n')
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        movie.run_movie(load_config(tmp_path / "movie.toml"), progress=False, report=False)
+    out = tmp_path / "out"
+    layers = movie_run_layers(out, field="fidelity", lazy=False)
+    (vdata, vkw, _), (sdata, _skw, _), (pdata, pkw, _) = layers
+    assert vdata.shape == (3, *shape) and vkw["scale"] == (1.0, *VOXEL)
+    assert sdata[0].shape == (3 * len(keyframe.uv), 4) and np.abs(sdata[2]).max() < 1e-3
+    np.testing.assert_allclose(sdata[0][sdata[0][:, 0] == 2, 1:],
+                               (keyframe.vertices + 2 * SHIFT)[keyframe.uv_to_vertex()],
+                               atol=1e-3)
+    assert pdata.shape == (3, 3, 32, 32) and pkw["translate"][1] == OFFSETS[0]
+    assert pkw["scale"][1] == pytest.approx(2.5)
+    # the movie hyperstack opens through our reader with the same frame axis
+    [(mdata, mkw, _)] = get_reader(str(out / "movie.tif"))(str(out / "movie.tif"))
+    assert mdata.shape == (3, 3, 32, 32) and mkw["scale"][1] == pytest.approx(2.5)
+    np.testing.assert_allclose(mdata, pdata, equal_nan=True)
+
+
 # ---------------------------------------------------------------------------- reader / writer
 def test_mesh_reader_keeps_uv_and_writer_round_trips(tmp_path, keyframe):
     path = tmp_path / "key.obj"
@@ -371,7 +419,8 @@ def _check_screenshot(viewer, qtbot):
             ly.visible = False
     viewer.layers["volume"].colormap = "magenta"
     assert viewer.dims.ndisplay == 3
-    viewer.camera.angles = (10, -30, 60)
+    camera = viewer.scene.camera if hasattr(viewer, "scene") else viewer.camera  # napari 0.9
+    camera.angles = (10, -30, 60)
     viewer.reset_view()
     viewer.dims.set_current_step(0, 1)
     qtbot.wait(100)
@@ -504,8 +553,10 @@ def test_project_step_equals_the_library_call(viewer, qtbot_, run_folder):
     run = opener.run
     vols = run.volumes(lazy=False)
     for t in (0, 2):
-        ref = proj_mod.project(run.wrapped[t], vols[t], resolution=VOXEL,
-                               offsets=(-2.5, 0.0, 2.5), grid=32)
+        with warnings.catch_warnings():  # cylindrical_uv folds at the ends of the gut
+            warnings.simplefilter("ignore", proj_mod.FlippedUVWarning)
+            ref = proj_mod.project(run.wrapped[t], vols[t], resolution=VOXEL,
+                                   offsets=(-2.5, 0.0, 2.5), grid=32)
         np.testing.assert_array_equal(layer.data[t], ref.data[0])
     # the surface lies in the bright shell: the middle layer is brighter than the outer ones
     mid = np.nanmean(layer.data[:, 1])

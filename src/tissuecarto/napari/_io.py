@@ -143,8 +143,12 @@ def read_tiff_layers(path: str | os.PathLike) -> list[LayerData]:
         scale = (1.0, *meta["scale"])
         translate = (0.0, float(meta["offsets"][0]) if meta["offsets"] is not None else 0.0,
                      0.0, 0.0)
-        kwargs = {"name": name, "channel_axis": 1, "scale": scale, "translate": translate,
+        kwargs = {"name": name, "scale": scale, "translate": translate,
                   "metadata": {"tissuecarto": _json_safe(meta)}}
+        if data.shape[1] == 1:
+            return [(data[:, 0], kwargs, "image")]
+        kwargs["channel_axis"] = 1
+        kwargs["name"] = [f"{name} c{c}" for c in range(data.shape[1])]
         return [(data, kwargs, "image")]
     data, meta = read_projection_tiff(path)
     kind = "projection"
