@@ -365,7 +365,8 @@ def untangle(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None, ri
 
 
 def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None = None,
-          max_rounds: int = 4) -> tuple[Mesh, np.ndarray]:
+          max_rounds: int = 4, locator: SurfaceLocator | None = None
+          ) -> tuple[Mesh, np.ndarray]:
     """Make a mesh lying on ``target`` cover it: insert vertices where it misses the target.
 
     Target vertices farther than ``threshold`` (µm) from the mesh are the misses. Each round,
@@ -385,6 +386,9 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
     radius : float, optional
         Suppression radius (µm) among misses of one round; default ``4 * threshold``.
     max_rounds : int
+    locator : SurfaceLocator, optional
+        Prebuilt closest-point structure of ``target``. Insertions whose new triangles would be
+        flipped against the target (see :func:`flipped_faces`) are not made.
 
     Returns
     -------
@@ -398,6 +402,7 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
     from .remesh import insert_vertices
 
     r = 4.0 * threshold if radius is None else float(radius)
+    tloc = _locator(target, locator)
     n0 = mesh.n_vertices
     out = mesh
     tv = target.vertices
@@ -420,7 +425,19 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
         pick = pick[np.argsort(-dist[pick])]
         _, first = np.unique(face[pick], return_index=True)
         pick = pick[first]
-        out = insert_vertices(out, face[pick], bary[pick], positions=tv[pick])
+        trial = insert_vertices(out, face[pick], bary[pick], positions=tv[pick])
+        # the 3 new faces of insertion i are rows m0 + i, m0 + p + i, m0 + 2p + i
+        p = len(pick)
+        m0 = trial.n_faces - 3 * p
+        bad = _flipped_subset(trial, target, tloc, np.arange(m0, trial.n_faces))
+        if len(bad):
+            good = np.ones(p, dtype=bool)
+            good[(bad - m0) % p] = False
+            pick = pick[good]
+            if len(pick) == 0:
+                break
+            trial = insert_vertices(out, face[pick], bary[pick], positions=tv[pick])
+        out = trial
     return out, np.arange(n0, out.n_vertices)
 
 
@@ -727,9 +744,13 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     fit, _ = untangle(fit, target, loc, flipped=flips)
     info["inserted_vertices"] = 0
     if cover_threshold is not None and np.isfinite(cover_threshold):
-        fit, inserted = cover(fit, target, threshold=cover_threshold, max_rounds=cover_rounds)
+        fit, inserted = cover(fit, target, threshold=cover_threshold, max_rounds=cover_rounds,
+                              locator=loc)
         info["inserted_vertices"] = len(inserted)
     flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
     fixed = np.arange(fit.n_vertices - info["inserted_vertices"], fit.n_vertices)
-    fit, info["flipped_faces"] = untangle(fit, target, loc, fixed=fixed, flipped=flips)
+    fit, left = untangle(fit, target, loc, fixed=fixed, flipped=flips)
+    if left:  # let the inserted vertices move as well
+        fit, left = untangle(fit, target, loc, rings=3, max_rounds=8)
+    info["flipped_faces"] = left
     return fit, info

@@ -1,0 +1,172 @@
+"""Properties of shrink-wrapping, on-surface smoothing, surface fitting and the propagation step."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from tissuecarto import Mesh
+from tissuecarto.geometry import SurfaceLocator
+from tissuecarto.metrics import fidelity, triangle_min_angles
+from tissuecarto.synthetic import ellipsoid, icosphere
+from tissuecarto.uv import spherical_uv
+from tissuecarto.wrapping import (
+    FlippedNormalsWarning,
+    cover,
+    fit_surface,
+    flipped_faces,
+    shrinkwrap,
+    shrinkwrap_step,
+    smooth_on_surface,
+    untangle,
+)
+
+
+@pytest.fixture(scope="module")
+def sphere() -> Mesh:
+    return spherical_uv(icosphere(20.0, 3), axis="z")
+
+
+@pytest.fixture(scope="module")
+def egg_target() -> Mesh:
+    return ellipsoid((30.0, 20.0, 15.0), subdivisions=4)
+
+
+def test_shrinkwrap_onto_itself_is_the_identity(sphere):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no flipped-normal warning either
+        w = shrinkwrap(sphere, sphere, smooth_target=0)
+    np.testing.assert_allclose(w.vertices, sphere.vertices, atol=1e-9)
+    np.testing.assert_array_equal(w.uv, sphere.uv)
+    np.testing.assert_array_equal(w.faces, sphere.faces)
+
+
+def test_fit_surface_onto_itself_is_the_identity(sphere):
+    w = fit_surface(sphere, sphere)
+    np.testing.assert_allclose(w.vertices, sphere.vertices, atol=1e-9)
+    np.testing.assert_array_equal(w.uv_faces, sphere.uv_faces)
+
+
+@pytest.mark.parametrize("coverage_mode", ["vertex", "surface"])
+def test_fit_sphere_onto_ellipsoid_lands_every_vertex_on_it(sphere, egg_target, coverage_mode):
+    w, info = fit_surface(sphere, egg_target, return_info=True, coverage_mode=coverage_mode)
+    a = np.array([30.0, 20.0, 15.0])
+    # on the ellipsoid mesh exactly, and on the analytic ellipsoid up to the mesh's chord error
+    d = SurfaceLocator(egg_target.vertices, egg_target.faces).distance(w.vertices)
+    assert d.max() < 1e-9
+    implicit = np.sqrt(((w.vertices / a) ** 2).sum(axis=1))
+    assert np.abs(implicit - 1).max() < 0.01
+    assert not flipped_faces(w, egg_target).any()
+    assert info["flipped_faces"] == 0
+    fid = fidelity(w, egg_target)
+    assert fid.target_to_wrapped.max < 1.0
+    np.testing.assert_array_equal(w.uv, sphere.uv)
+
+
+def test_shrinkwrap_warns_when_normals_flip(sphere):
+    tiny = icosphere(1.0, 2)
+    far = tiny.with_vertices(tiny.vertices + np.array([0.0, 0.0, 40.0]))
+    with pytest.warns(FlippedNormalsWarning, match="flipped"):
+        shrinkwrap(sphere, far, smooth_target=0)
+
+
+def test_smooth_on_surface_stays_on_the_target_and_evens_triangles(egg_target):
+    rng = np.random.default_rng(0)
+    s = icosphere(20.0, 3)
+    w = shrinkwrap(s, egg_target, smooth_target=0, warn=False)
+    # jitter along the surface, then smooth back
+    v = w.vertices + rng.normal(0, 0.4, w.vertices.shape)
+    loc = SurfaceLocator(egg_target.vertices, egg_target.faces)
+    jittered = w.with_vertices(loc.query(v)[2])
+    sm = smooth_on_surface(jittered, egg_target, iterations=10, locator=loc)
+    assert loc.distance(sm.vertices).max() < 1e-9
+    assert np.median(triangle_min_angles(sm)) > np.median(triangle_min_angles(jittered))
+    fixed = np.arange(10)
+    sm2 = smooth_on_surface(jittered, egg_target, iterations=3, fixed=fixed)
+    np.testing.assert_array_equal(sm2.vertices[fixed], jittered.vertices[fixed])
+
+
+def test_untangle_removes_a_fold_on_a_plane():
+    from tissuecarto.synthetic import plane_patch
+
+    plane = plane_patch((20.0, 20.0), resolution=2.0)
+    v = plane.vertices.copy()
+    centre = int(np.argmin(np.linalg.norm(v[:, :2] - v[:, :2].mean(0), axis=1)))
+    v[centre, :2] += 3.5  # push one vertex over its neighbours: its star folds
+    folded = plane.with_vertices(v)
+    assert flipped_faces(folded, plane).any()
+    fixed, left = untangle(folded, plane)
+    assert left == 0 and not flipped_faces(fixed, plane).any()
+    assert np.abs(fixed.vertices[:, 2]).max() < 1e-12
+    far = np.linalg.norm(v[:, :2] - v[centre, :2], axis=1) > 12
+    np.testing.assert_array_equal(fixed.vertices[far], folded.vertices[far])
+
+
+def test_cover_inserts_vertices_at_missed_spikes(sphere):
+    # a target with a thin spike that a smooth wrap bridges over
+    t = icosphere(20.0, 3)
+    v = t.vertices.copy()
+    top = int(np.argmax(v[:, 2]))
+    v[top] *= 1.15
+    target = t.with_vertices(v)
+    w = shrinkwrap(sphere, target, smooth_target=0, warn=False)
+    # drop the spike from the wrap: move the top vertex down to the sphere
+    wv = w.vertices.copy()
+    wv[top] = sphere.vertices[top] * 0.999
+    w = w.with_vertices(SurfaceLocator(target.vertices, target.faces).query(wv)[2])
+    before = fidelity(w, target).target_to_wrapped.max
+    covered, inserted = cover(w, target, threshold=0.5)
+    after = fidelity(covered, target).target_to_wrapped.max
+    assert before > 0.5 and after <= 0.5 and len(inserted) >= 1
+    np.testing.assert_array_equal(covered.uv[: len(w.uv)], w.uv)
+    np.testing.assert_array_equal(covered.vertices[: w.n_vertices], w.vertices)
+
+
+def test_bad_input_names_the_mesh(sphere):
+    bad = sphere.with_vertices(np.where(np.arange(sphere.n_vertices)[:, None] == 3, np.nan,
+                                        sphere.vertices)).replace(name="frame_7")
+    with pytest.raises(ValueError, match="frame_7"):
+        fit_surface(bad, sphere)
+    with pytest.raises(ValueError, match="non-negative"):
+        fit_surface(sphere, sphere, stiffness=-1.0)
+    with pytest.raises(ValueError, match="coverage_mode"):
+        fit_surface(sphere, sphere, coverage_mode="nearest")
+
+
+def test_shrinkwrap_step_on_the_decimated_midgut():
+    from tissuecarto.datasets import midgut_mesh
+    from tissuecarto.uv import cylindrical_uv
+
+    key = cylindrical_uv(midgut_mesh(1))
+    src = key
+    for frame in (2, 3):
+        target = midgut_mesh(frame)
+        w, info = shrinkwrap_step(src, target, keyframe=key)
+        fid = fidelity(w, target)
+        assert fid.wrapped_to_target.max < 1e-6
+        assert fid.target_to_wrapped.max <= 1.0
+        assert fid.target_to_wrapped.p95 <= 0.5
+        assert not flipped_faces(w, target).any() and info["flipped_faces"] == 0
+        # the keyframe's UV coordinates unchanged, new UV vertices inside the map
+        np.testing.assert_array_equal(w.uv[: len(key.uv)], key.uv)
+        assert w.is_manifold() and w.genus() == 0
+        src = w
+
+
+def test_propagate_dispatches_shrinkwrap_both_directions():
+    from tissuecarto.datasets import midgut_mesh
+    from tissuecarto.propagation import propagate
+    from tissuecarto.uv import cylindrical_uv
+
+    frames = [midgut_mesh(i) for i in (1, 2, 3)]
+    key = cylindrical_uv(frames[1])
+    res = propagate(key, frames, method="shrinkwrap", direction="both", key_index=1,
+                    progress=False)
+    for i, (m, rep) in enumerate(zip(res.meshes, res.reports)):
+        assert rep["fidelity"]["wrapped_to_target"]["max"] < 1e-6
+        assert rep["fidelity"]["target_to_wrapped"]["max"] <= 1.0
+        np.testing.assert_array_equal(m.uv[: len(key.uv)], key.uv)
+        if i != 1:
+            assert rep["method"] == "shrinkwrap" and rep["flipped_faces"] == 0
