@@ -50,7 +50,8 @@ __all__ = [
 ]
 
 _INSIDE_EPS = 1e-9
-_CHUNK = 1 << 21  # candidate pixels per rasterization chunk
+_CHUNK = 1 << 16  # pixels per rasterization chunk (cache-sized vectorized passes)
+_PIXEL_CHUNK = 1 << 15  # pixels per sampling chunk
 
 
 class FlippedUVWarning(UserWarning):
@@ -476,7 +477,8 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
     order : int
         Spline order for sampling the volume: 0 nearest, 1 trilinear (default), 3 cubic.
     progress : callable, optional
-        Called with 1 after each (channel, layer) is sampled (e.g. ``tqdm.update``).
+        Called with the work done after each chunk of pixels, in units of one
+        (channel, layer) image, ``channels * layers`` in total (e.g. ``tqdm.update``).
     margin : float
         UV distance within which pixels outside the layout still get the values of their
         closest layout point (see :func:`rasterize_uv`); 0.01 reproduces the reference
@@ -514,38 +516,47 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
             f"those parts of the map fold over (repair with tissuecarto.uv)",
             FlippedUVWarning, stacklevel=2)
 
-    corners = mesh.faces[raster.faces]  # (p, 3) vertex indices
-    pos = raster.interpolate_vertices(mesh.vertices, corners)  # (p, 3) float64, µm
-    if mesh.normals is not None:
-        nrm = raster.interpolate_vertices(mesh.normals, mesh.normal_faces[raster.faces])
-    else:
-        nrm = raster.interpolate_vertices(mesh.vertex_normals, corners)
-    norm = np.sqrt(np.einsum("pd,pd->p", nrm, nrm))[:, None]
-    nrm /= np.where(norm > 0, norm, 1.0)
-
     n_c, n_l = vol.n_channels, len(offs)
     npx = grid * grid
+    n_pix = len(raster.pixels)
     data = np.full((n_c, n_l, npx), np.nan, dtype=np.float32)
+    pos_img = np.full((3, npx), np.nan, dtype=np.float32)
+    nrm_img = np.full((3, npx), np.nan, dtype=np.float32)
     origin = np.asarray(vol.origin)
     inv_vs = 1.0 / np.asarray(vol.voxel_size)
-    base = ((pos - origin) * inv_vs).T.copy()  # (3, p) voxel coordinates of the surface
-    step = (nrm * inv_vs).T.copy()
-    coords = np.empty_like(base)
-    for c in range(n_c):
-        channel = vol.data[c]
-        if order > 1:
-            channel = ndimage.spline_filter(channel, order=order, output=np.float32)
-        for k, o in enumerate(offs):
-            np.multiply(step, o, out=coords)
-            coords += base
-            if order == 1:
-                data[c, k, raster.pixels] = sample_trilinear(channel, coords)
-            else:
-                data[c, k, raster.pixels] = ndimage.map_coordinates(
-                    channel, coords, order=order, mode="constant", cval=np.nan,
-                    prefilter=False, output=np.float32)
-            if progress is not None:
-                progress(1)
+    if mesh.normals is not None:
+        nvals, nfaces = mesh.normals, mesh.normal_faces
+    else:
+        nvals, nfaces = mesh.vertex_normals, mesh.faces
+    channels = [vol.data[c] if order <= 1 else
+                ndimage.spline_filter(vol.data[c], order=order, output=np.float32)
+                for c in range(n_c)]
+    # pixel chunks small enough for the caches: every step below is a vectorized pass
+    chunk = _PIXEL_CHUNK
+    for s0 in range(0, n_pix, chunk):
+        sl = slice(s0, min(s0 + chunk, n_pix))
+        faces = raster.faces[sl]
+        bary = raster.bary[sl]
+        pix = raster.pixels[sl]
+        pos = _blend(mesh.vertices, mesh.faces[faces], bary)  # (q, 3) float64, µm
+        nrm = _blend(nvals, nfaces[faces], bary)
+        norm = np.sqrt(np.einsum("pd,pd->p", nrm, nrm))[:, None]
+        nrm /= np.where(norm > 0, norm, 1.0)
+        pos_img[:, pix] = pos.T
+        nrm_img[:, pix] = nrm.T
+        base = ((pos - origin) * inv_vs).T  # (3, q) voxel coordinates of the surface
+        step = (nrm * inv_vs).T
+        for c in range(n_c):
+            for k, o in enumerate(offs):
+                coords = base + o * step
+                if order == 1:
+                    data[c, k, pix] = sample_trilinear(channels[c], coords)
+                else:
+                    data[c, k, pix] = ndimage.map_coordinates(
+                        channels[c], coords, order=order, mode="constant", cval=np.nan,
+                        prefilter=False, output=np.float32)
+        if progress is not None:
+            progress(n_c * n_l * (sl.stop - sl.start) / n_pix)
     params = {
         "mesh": mesh.name, "n_vertices": mesh.n_vertices, "n_faces": mesh.n_faces,
         "volume": vol.name, "volume_shape": list(vol.shape), "origin": list(vol.origin),
@@ -555,14 +566,22 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
     }
     return Projection(
         data=data.reshape(n_c, n_l, grid, grid),
-        positions=raster.to_image(pos),
-        normals=raster.to_image(nrm),
+        positions=pos_img.reshape(3, grid, grid),
+        normals=nrm_img.reshape(3, grid, grid),
         mask=raster.mask,
         offsets=offs,
         voxel_size=vol.voxel_size,
         order=order,
         params=params,
     )
+
+
+def _blend(values: np.ndarray, corners: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Barycentric blend of per-vertex rows ``values`` (n, d) at corners (q, 3) -> (q, d)."""
+    out = values[corners[:, 0]] * bary[:, 0:1]
+    out += values[corners[:, 1]] * bary[:, 1:2]
+    out += values[corners[:, 2]] * bary[:, 2:3]
+    return out
 
 
 def sample_trilinear(volume: np.ndarray, coords: np.ndarray) -> np.ndarray:
