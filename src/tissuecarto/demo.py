@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["demo_pattern", "demo_volume", "run_demo"]
+__all__ = ["demo_pattern", "demo_volume", "run_demo", "run_movie_demo"]
 
 DEMO_VOXEL_SIZE = (1.5, 1.0, 1.0)  # µm (z, y, x); anisotropic like a light-sheet stack
 DEMO_SHELL_SIGMA = 2.0  # µm, thickness of the fluorescent shell around the surface
@@ -96,7 +96,7 @@ def demo_volume(mesh, voxel_size=DEMO_VOXEL_SIZE, sigma: float = DEMO_SHELL_SIGM
 
 
 def run_demo(out_dir: str | os.PathLike = "tissuecarto-demo", quiet: bool = False,
-             grid: int = 512) -> dict[str, Path]:
+             grid: int = 512, movie: bool = True, workers: int = 1) -> dict[str, Path]:
     """Run the demo and write its files into ``out_dir``.
 
     Parameters
@@ -107,12 +107,19 @@ def run_demo(out_dir: str | os.PathLike = "tissuecarto-demo", quiet: bool = Fals
         Print nothing.
     grid : int
         UV grid of the projection.
+    movie : bool
+        Also run the whole movie pipeline (:func:`run_movie_demo`): a synthetic movie with
+        ground truth and the embedded midgut meshes, each with its report, movie TIFF and
+        previews.
+    workers : int
+        Worker processes of the movie pipeline.
 
     Returns
     -------
     dict of Path
         ``projection`` (TIFF), ``positions``, ``normals``, ``json``, ``preview`` (PNG),
-        ``uv_layout`` (PNG), ``mesh`` (OBJ).
+        ``uv_layout`` (PNG), ``mesh`` (OBJ); with ``movie``, also the entries of
+        :func:`run_movie_demo`.
     """
     from . import datasets
     from .io import write_mesh
@@ -170,4 +177,131 @@ def run_demo(out_dir: str | os.PathLike = "tissuecarto-demo", quiet: bool = Fals
     say(f"wrote into {out}/:")
     for key in ("projection", "preview", "uv_layout", "positions", "normals", "json", "mesh"):
         say(f"  {key:10s} {paths[key]}")
+    if movie:
+        paths.update(run_movie_demo(out, key_mesh=uv_mesh, quiet=quiet, grid=grid,
+                                    workers=workers))
+        say(f"open {paths['synthetic_report']} and {paths.get('midgut_report', '')} in a "
+            "browser; movie.tif opens in Fiji as a movie")
     return {k: Path(v) for k, v in paths.items()}
+
+
+# ------------------------------------------------------------------------------ the movie demo
+def _write_midgut_movie(folder: Path, key_mesh, frames: list[int], grid: int) -> Path:
+    """A movie folder from the embedded midgut meshes: the meshes, a volume per frame with
+    :func:`demo_pattern` rendered on a thin sheet at the frame's surface (voxel size
+    (2, 1.5, 1.5) µm, origin 0), the keyframe with its UV map and a movie.toml (shrinkwrap)."""
+    import tifffile
+
+    from . import datasets
+    from .io import write_mesh
+    from .io.atomic import atomic_path, atomic_write_text
+    from .synthetic import render_volume, sample_surface
+
+    vs = np.array([2.0, 1.5, 1.5])
+    meshes = [datasets.midgut_mesh(t) for t in frames]
+    hi = np.max([m.vertices.max(0) for m in meshes], axis=0) + 10.0
+    shape = tuple(int(s) for s in np.ceil(hi / vs))
+    rng = np.random.default_rng(0)
+    (folder / "meshes").mkdir(parents=True, exist_ok=True)
+    (folder / "volumes").mkdir(exist_ok=True)
+    for t, m in zip(frames, meshes):
+        write_mesh(m, folder / "meshes" / f"mesh_{t:04d}.obj")
+        pts = sample_surface(m, int(m.area * 1.5), rng).positions(m.vertices, m.faces)
+        vol = render_volume({"pattern": (pts, demo_pattern(pts), 0.0)}, shape, vs,
+                            psf_sigma=(1.5, 0.7, 0.7), noise=0.02, seed=t)
+        with atomic_path(folder / "volumes" / f"volume_{t:04d}.tif") as tmp:
+            tifffile.imwrite(tmp, vol[0], imagej=True, resolution=(1 / vs[2], 1 / vs[1]),
+                             metadata={"spacing": vs[0], "unit": "um", "axes": "ZYX"})
+    write_mesh(key_mesh, folder / f"keyframe_{frames[0]:04d}.obj")
+    text = f"""# The embedded midgut meshes (decimated), each with a synthetic volume
+[frames]
+mesh = "meshes/mesh_{{t:04d}}.obj"
+image = "volumes/volume_{{t:04d}}.tif"
+times = [{frames[0]}, {frames[-1]}]
+
+[[keyframes]]
+t = {frames[0]}
+mesh = "keyframe_{frames[0]:04d}.obj"
+
+[wrapping]
+regime = "shrinkwrap"
+
+[projection]
+grid = {grid}
+offsets = [-2.0, 0.0, 2.0]
+
+[output]
+folder = "out"
+"""
+    return atomic_write_text(folder / "movie.toml", text)
+
+
+def run_movie_demo(out_dir: str | os.PathLike, key_mesh=None, quiet: bool = False,
+                   grid: int = 512, workers: int = 1, frames: int = 10) -> dict[str, Path]:
+    """The movie part of the demo: the whole pipeline on two movies.
+
+    1. ``OUT/movie-synthetic``: a synthetic movie with ground truth (an asymmetric egg,
+       moderate growth, constriction and turn; 10 frames, each remeshed independently,
+       two-channel volumes with anisotropic voxels) run in the shrinkwrap regime; the drift of
+       the pattern in UV against the ground truth goes into its report.
+    2. ``OUT/movie-midgut``: the embedded midgut meshes (frames 1..``frames``) with synthetic
+       volumes, wrapped from frame 1 (``key_mesh``, the demo's UV map) by shrink-wrapping.
+
+    Each writes the run folder of :mod:`tissuecarto.movie` (report.html, movie.tif,
+    movie.ome.zarr, projections/, meshes/, plots/) under ``<movie>/out``.
+
+    Returns
+    -------
+    dict of Path
+        ``synthetic_report``, ``synthetic_movie``, ``midgut_report``, ``midgut_movie``.
+    """
+    from .config import load_config
+    from .movie import run_movie
+    from .report import write_report
+    from .synthetic import synthetic_movie, uv_drift, write_synthetic_movie
+
+    def say(msg: str) -> None:
+        if not quiet:
+            print(msg, flush=True)
+
+    out = Path(out_dir)
+    paths: dict[str, Path] = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        # 1. synthetic movie with ground truth
+        syn = out / "movie-synthetic"
+        mv = synthetic_movie(shape="egg", deformation="moderate", n_frames=frames,
+                             n_vertices=2500, seed=0)
+        toml = write_synthetic_movie(syn, movie=mv, regime="shrinkwrap", grid=grid)
+        say(f"synthetic movie: {frames} frames (egg, growth + constriction + turn), "
+            f"volumes zyx {mv.volume_shape} of {'x'.join(f'{v:g}' for v in mv.voxel_size)} "
+            f"µm, 2 channels; running the pipeline ...")
+        cfg = load_config(toml)
+        res = run_movie(cfg, workers=workers, progress=not quiet, report=False, log=say)
+        wrapped = [res.wrapped[t] for t in cfg.times]
+        drift = uv_drift(wrapped, mv, grid=grid, periodic=(True, False))
+        extra = {"ground_truth_drift_px": dict(drift.as_dict(), grid=grid,
+                                               spots=len(mv.spots))}
+        write_report(res, cfg, extra=extra)
+        say(f"  pattern drift against the ground truth (grid {grid}): median "
+            f"{drift.median:.2f} px, p95 {drift.p95:.2f} px, max {drift.max:.2f} px")
+        paths["synthetic_report"] = cfg.output / "report.html"
+        paths["synthetic_movie"] = cfg.output / "movie.tif"
+        # 2. the embedded midgut meshes
+        if key_mesh is not None:
+            mid = out / "movie-midgut"
+            toml = _write_midgut_movie(mid, key_mesh, list(range(1, frames + 1)), grid)
+            say(f"midgut movie: embedded meshes 1..{frames} ({key_mesh.n_vertices} vertices), "
+                "wrapped from frame 1 by shrink-wrapping ...")
+            cfg = load_config(toml)
+            res = run_movie(cfg, workers=workers, progress=not quiet, log=say)
+            worst = max(max(f["fidelity"]["wrapped_to_target"]["p95"],
+                            f["fidelity"]["target_to_wrapped"]["p95"]) for f in res.frames)
+            say(f"  worst fidelity p95 over frames {worst:.2f} µm (both ways), flipped UV "
+                f"triangles {sum(f['flipped_uv'] for f in res.frames)}")
+            paths["midgut_report"] = cfg.output / "report.html"
+            paths["midgut_movie"] = cfg.output / "movie.tif"
+    say("movie results:")
+    for k, p in paths.items():
+        say(f"  {k:17s} {p}")
+    return paths
