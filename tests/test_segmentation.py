@@ -361,3 +361,21 @@ def test_converged_result_does_not_depend_on_the_init(solid_movie):
     c = segment_frame(vols[1], vs, init=segment_frame(vols[0], vs))
     for other in (b, c):
         assert np.count_nonzero(a.mask != other.mask) < 1e-3 * a.mask.sum()
+
+
+def test_voxelized_midgut_remeshes_to_a_closed_sphere_near_the_original():
+    from tissuecarto.datasets import midgut_mesh
+
+    truth = midgut_mesh(1)  # decimated embedded frame: constrictions, closed genus 0
+    vs = np.array([3.0, 1.5, 1.5])
+    origin = truth.vertices.min(axis=0) - 4 * vs
+    shape = tuple(int(n) for n in np.ceil(np.ptp(truth.vertices, axis=0) / vs) + 8)
+    g = np.meshgrid(*[origin[i] + np.arange(shape[i]) * vs[i] for i in range(3)],
+                    indexing="ij")
+    w = igl.fast_winding_number(truth.vertices, truth.faces,
+                                np.stack([x.ravel() for x in g], axis=1)).reshape(shape)
+    mask = np.abs(w) > 0.5  # binary voxelization, no partial volumes
+    mesh = mesh_from_segmentation(mask, vs, origin=origin, edge_length=3.0)
+    assert mesh.is_closed() and mesh.is_manifold() and mesh.genus() == 0
+    assert np.percentile(_voxel_error(mesh, truth, vs), 95) < 1.0
+    assert np.percentile(_voxel_error(truth, mesh, vs), 95) < 1.0
