@@ -178,6 +178,10 @@ def _wrap(x: np.ndarray) -> np.ndarray:
     return x - np.floor(x + 0.5)
 
 
+_MAX_OVERSHOOT = 0.05  # seam-face overshoot absorbed by compression; beyond it (faces next
+# to the axis, whose azimuths spread widely) corners are clamped onto the edge u = 1
+
+
 def _seamed_map(mesh: Mesh, u: np.ndarray, v: np.ndarray, radial: np.ndarray) -> Mesh:
     """Build a UV map with a seam from per-vertex azimuth u in [0, 1) and v.
 
@@ -187,7 +191,8 @@ def _seamed_map(mesh: Mesh, u: np.ndarray, v: np.ndarray, radial: np.ndarray) ->
     corner nearest the axis of a face that winds around it) get a private UV vertex per face,
     at the mean azimuth of the face's other corners. The overshoot beyond u = 1 is absorbed by
     a monotone piecewise-linear compression of the last strip of the map (the rest of the map
-    is untouched), so u ends in [0, 1] without degenerate or flipped seam faces.
+    is untouched), so u ends in [0, 1] without degenerate or flipped seam faces; only corners
+    next to the axis that overshoot by more than 5% of the width are clamped onto u = 1.
     """
     f = mesh.faces
     n, m = mesh.n_vertices, mesh.n_faces
@@ -214,9 +219,9 @@ def _seamed_map(mesh: Mesh, u: np.ndarray, v: np.ndarray, radial: np.ndarray) ->
     uv = np.empty((len(uniq), 2))
     uv[inv, 0] = uv_u.ravel()
     uv[inv, 1] = v[f].ravel()
-    over = float(uv[:, 0].max()) - 1.0
+    over = min(float(uv[:, 0].max()) - 1.0, _MAX_OVERSHOOT)
     if over > 0:
-        width = min(0.5, max(3.0 * over, 0.02))
+        width = max(3.0 * over, 0.02)
         knee = 1.0 - width
         hi = uv[:, 0] > knee
         uv[hi, 0] = knee + (uv[hi, 0] - knee) * (width / (width + over))
