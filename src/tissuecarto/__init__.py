@@ -14,11 +14,16 @@ from .projection import (FlippedUVWarning, Projection, image_to_vertex_field, pr
                          rasterize_uv, vertex_field_to_image)
 from .registration import (RegistrationError, RegistrationWarning, align_by_inertia, icp,
                            procrustes, register)
+from .remesh import (insert_vertices, isotropic_remesh, make_delaunay, split_edges, subdivide,
+                     subdivide_adaptive)
 from .segmentation import (Segmentation, SegmentationError, TopologyWarning,
                            mesh_from_segmentation, movie_limits, normalize_movie, segment_frame,
                            segment_movie)
+from .smoothing import smooth_laplacian, smooth_taubin, smooth_vertex_field
 from .uv import (cylindrical_uv, flipped_triangles, make_uv, planar_uv, repair_uv,
                  spherical_uv, uv_islands, uv_mask)
+from .wrapping import (FlippedNormalsWarning, cover, fit_surface, flipped_faces, shrinkwrap,
+                       shrinkwrap_step, smooth_on_surface, untangle)
 
 __all__ = [
     "__version__",
@@ -73,4 +78,21 @@ __all__ = [
     "subsample",
     "vertex_field_to_image",
     "write_projection",
+    "insert_vertices",
+    "isotropic_remesh",
+    "make_delaunay",
+    "split_edges",
+    "subdivide",
+    "subdivide_adaptive",
+    "smooth_laplacian",
+    "smooth_taubin",
+    "smooth_vertex_field",
+    "FlippedNormalsWarning",
+    "cover",
+    "fit_surface",
+    "flipped_faces",
+    "shrinkwrap",
+    "shrinkwrap_step",
+    "smooth_on_surface",
+    "untangle",
 ]
