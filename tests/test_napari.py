@@ -587,6 +587,21 @@ def test_step_bad_input_and_worker_failures_are_reported(viewer, qtbot_, two_lay
     assert "wrap exploded" in w._status.value and len(viewer.layers) == n_layers
 
 
+def test_napari_opens_and_saves_through_the_plugin(viewer, tmp_path, keyframe, run_folder):
+    """The npe2 contributions as napari uses them: File > Open and File > Save Layer."""
+    path = tmp_path / "key.obj"
+    write_mesh(keyframe, path)
+    [layer] = viewer.open(str(path), plugin="tissuecarto")
+    assert type(layer).__name__ == "Surface" and layer.data[0].shape == (len(keyframe.uv), 3)
+    np.testing.assert_allclose(layer.features["u"], keyframe.uv[:, 0], atol=1e-6)
+    saved = viewer.layers.save(str(tmp_path / "saved.obj"), selected=False,
+                               plugin="tissuecarto")
+    np.testing.assert_array_equal(read_mesh(saved[0]).uv_faces, keyframe.uv_faces)
+    layers = viewer.open(str(run_folder["path"]), plugin="tissuecarto")
+    assert [ly.name for ly in layers] == ["volume", "wrapped", "projection c0", "projection c1"]
+    assert viewer.dims.nsteps[0] == 3
+
+
 def test_manifest_is_valid_and_discovered():
     pytest.importorskip("npe2")
     pytest.importorskip("magicgui")

@@ -36,7 +36,7 @@ from ._runfolder import MovieRun, read_movie_run
 if TYPE_CHECKING:  # pragma: no cover
     import napari
 
-__all__ = ["MovieRunWidget", "StepWidget", "image_volume", "surface_meshes"]
+__all__ = ["MovieRunWidget", "StepWidget", "frame_volume", "image_volume", "surface_meshes"]
 
 AXIS_LABELS = ("frame", "z", "y", "x")
 
@@ -229,19 +229,25 @@ def surface_meshes(layer) -> list[Mesh]:
     return layer_to_meshes(layer.data, layer.metadata, layer.features, name=layer.name)
 
 
-def image_volume(layer) -> tuple[np.ndarray, np.ndarray]:
-    """(frames, 1, z, y, x) float32 volumes and the voxel size (z, y, x) of an image layer.
+def image_volume(layer) -> tuple[Any, np.ndarray]:
+    """The frames of an image layer and its voxel size (z, y, x) in µm.
 
     A 3D layer is one frame; a 4D layer has the frame axis first. The voxel size is the
-    layer's scale over its last three axes (µm).
+    layer's scale over its last three axes. The data is returned as it is (numpy or a lazy
+    dask array, (frames, z, y, x)); :func:`frame_volume` reads one frame.
     """
-    data = np.asarray(layer.data, dtype=np.float32)
+    data = layer.data
     if data.ndim == 3:
         data = data[None]
     if data.ndim != 4:
         raise ValueError(f"image layer {layer.name!r} must be (z, y, x) or (frame, z, y, x), "
                          f"got shape {data.shape}")
-    return data[:, None], np.asarray(layer.scale[-3:], dtype=np.float64)
+    return data, np.asarray(layer.scale[-3:], dtype=np.float64)
+
+
+def frame_volume(frames, i: int) -> np.ndarray:
+    """(1, z, y, x) float32: frame ``i`` of :func:`image_volume`'s data (read if lazy)."""
+    return np.asarray(frames[i], dtype=np.float32)[None]
 
 
 def _call(fn: Callable, *args, **kwargs):
@@ -465,7 +471,7 @@ class StepWidget(Container, _WorkerMixin):
             out = []
             for i in range(n):
                 m = meshes[i if len(meshes) > 1 else 0]
-                v = volumes[i if len(volumes) > 1 else 0]
+                v = frame_volume(volumes, i if len(volumes) > 1 else 0)
                 out.append(run_project(m, v, voxel, offsets, grid))
                 yield i + 1
             return out
