@@ -104,7 +104,8 @@ def run_reference(mesh, vol, ours):
         obj = Path(tmp) / "mesh.obj"
         npy = Path(tmp) / "vol.npy"
         res = Path(tmp) / "ref.npy"
-        write_mesh(mesh, obj)
+        # the reference needs vn normals in the OBJ: write our vertex normals per corner
+        write_mesh(mesh.replace(normals=mesh.vertex_normals, normal_faces=mesh.faces), obj)
         np.save(npy, vol.data[0])
         script = REF_SCRIPT % (list(OFFSETS), GRID)
         proc = subprocess.run([str(REFVENV), "-c", script, str(obj), str(npy), str(res)],

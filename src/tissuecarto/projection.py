@@ -25,8 +25,10 @@ outside the volume give NaN, as do pixels outside the UV layout.
 from __future__ import annotations
 
 import itertools
+import os
 import warnings
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -217,7 +219,24 @@ def _scanline_spans(r0, r1, r2, c0, c1, c2, valid, n1: int):
         yield sf[a:b], row[a:b], cl[a:b], width[a:b]
 
 
-def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0) -> UVRaster:
+def _workers(workers: int | None) -> int:
+    if workers is None:
+        return max(1, min(os.cpu_count() or 1, 4))
+    return max(1, int(workers))
+
+
+def _map(func, items: list, workers: int | None):
+    """``map`` in order, on a thread pool when there are several items and workers."""
+    n = _workers(workers)
+    if n == 1 or len(items) < 2:
+        yield from map(func, items)
+        return
+    with ThreadPoolExecutor(max_workers=n) as pool:
+        yield from pool.map(func, items)
+
+
+def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0,
+                 workers: int | None = None) -> UVRaster:
     """Rasterize the mesh's UV triangles on a ``grid`` x ``grid`` UV grid.
 
     Parameters
@@ -232,6 +251,9 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0) -> UVRaster:
         continued constantly outward). 0 (default): only pixels inside UV triangles. The
         reference implementation (blender-tissue-cartography 0.0.5) uses 0.01 (its squared
         distance threshold 1e-4).
+    workers : int, optional
+        Threads for the chunked passes; default: the number of CPUs (at most 4). The result
+        does not depend on it.
 
     Returns
     -------
@@ -262,8 +284,8 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0) -> UVRaster:
     bad = (area2 * sign < 0) | degenerate
     n_flipped = len(np.unique(copy_face[bad]))
 
-    pix_parts, face_parts, bary_parts, score_parts = [], [], [], []
-    for sf, row, col0, width in _scanline_spans(r0, r1, r2, c0, c1, c2, ~degenerate, n1):
+    def spans_to_pixels(chunk):
+        sf, row, col0, width = chunk
         # barycentrics are affine in (row, col): l = alpha(face, row) + beta(face) * col
         inv = 1.0 / area2[sf]
         y = row.astype(np.float64)
@@ -278,10 +300,16 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0) -> UVRaster:
         l0 = np.repeat(a0, width) + np.repeat(b0, width) * cf
         l1 = np.repeat(a1, width) + np.repeat(b1, width) * cf
         l2 = 1.0 - l0 - l1
-        pix_parts.append(np.repeat(row * grid, width) + col)
-        face_parts.append(np.repeat(sf, width))
-        bary_parts.append(np.column_stack([l0, l1, l2]))
-        score_parts.append(np.minimum(np.minimum(l0, l1), l2))
+        return (np.repeat(row * grid, width) + col, np.repeat(sf, width),
+                np.column_stack([l0, l1, l2]), np.minimum(np.minimum(l0, l1), l2))
+
+    parts = list(_map(spans_to_pixels,
+                      list(_scanline_spans(r0, r1, r2, c0, c1, c2, ~degenerate, n1)), workers))
+    pix_parts = [q[0] for q in parts]
+    face_parts = [q[1] for q in parts]
+    bary_parts = [q[2] for q in parts]
+    score_parts = [q[3] for q in parts]
+    del parts
 
     if pix_parts:
         pix = np.concatenate(pix_parts)
@@ -310,8 +338,11 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0) -> UVRaster:
     covered = np.flatnonzero(owner >= 0)
     sel = owner[covered]
     faces = copy_face[fac[sel]]
-    bary = np.clip(bar[sel], 0.0, 1.0)
-    bary /= bary.sum(axis=1, keepdims=True)
+    bary = bar[sel]
+    fix = np.flatnonzero(sco[sel] < 0)  # pixels within the edge tolerance: clamp
+    if len(fix):
+        b = np.clip(bary[fix], 0.0, 1.0)
+        bary[fix] = b / b.sum(axis=1, keepdims=True)
     if margin > 0 and len(tf):
         extra = _margin_pixels(uv, tf, pr, pc, owner >= 0, grid, margin)
         if extra is not None:
@@ -459,7 +490,8 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
             resolution: Sequence[float] | float | None = None,
             offsets: Sequence[float] = (0.0,), grid: int = 256, order: int = 1,
             progress: Callable[[int], None] | None = None,
-            margin: float = 0.0, raster: UVRaster | None = None) -> Projection:
+            margin: float = 0.0, raster: UVRaster | None = None,
+            workers: int | None = None) -> Projection:
     """Cartographic projection of a volume onto a mesh's UV map.
 
     Parameters
@@ -486,6 +518,9 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
     raster : UVRaster, optional
         A precomputed :func:`rasterize_uv` of this mesh's UV map at this ``grid`` (reused across
         frames that share a UV map and connectivity); ``margin`` is then ignored.
+    workers : int, optional
+        Threads sampling chunks of pixels; default: the number of CPUs (at most 4). The result
+        does not depend on it.
 
     Returns
     -------
@@ -507,7 +542,7 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
         raise ValueError(f"order must be 0..5, got {order}")
     own_raster = raster is None
     if own_raster:
-        raster = rasterize_uv(mesh, grid, margin=margin)
+        raster = rasterize_uv(mesh, grid, margin=margin, workers=workers)
     elif raster.grid != grid:
         raise ValueError(f"raster was made for grid {raster.grid}, not {grid}")
     if raster.n_flipped:
@@ -532,9 +567,7 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
                 ndimage.spline_filter(vol.data[c], order=order, output=np.float32)
                 for c in range(n_c)]
     # pixel chunks small enough for the caches: every step below is a vectorized pass
-    chunk = _PIXEL_CHUNK
-    for s0 in range(0, n_pix, chunk):
-        sl = slice(s0, min(s0 + chunk, n_pix))
+    def work(sl: slice) -> int:
         faces = raster.faces[sl]
         bary = raster.bary[sl]
         pix = raster.pixels[sl]
@@ -555,8 +588,14 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
                     data[c, k, pix] = ndimage.map_coordinates(
                         channels[c], coords, order=order, mode="constant", cval=np.nan,
                         prefilter=False, output=np.float32)
+        return sl.stop - sl.start
+
+    # pixel chunks small enough for the caches; chunks write disjoint pixels, so threads can
+    # share them (numpy releases the GIL in these passes)
+    slices = [slice(a, min(a + _PIXEL_CHUNK, n_pix)) for a in range(0, n_pix, _PIXEL_CHUNK)]
+    for done in _map(work, slices, workers):
         if progress is not None:
-            progress(n_c * n_l * (sl.stop - sl.start) / n_pix)
+            progress(n_c * n_l * done / n_pix)
     params = {
         "mesh": mesh.name, "n_vertices": mesh.n_vertices, "n_faces": mesh.n_faces,
         "volume": vol.name, "volume_shape": list(vol.shape), "origin": list(vol.origin),
@@ -611,27 +650,29 @@ def sample_trilinear(volume: np.ndarray, coords: np.ndarray) -> np.ndarray:
     z, y, x = coords
     with np.errstate(invalid="ignore"):
         ok = (z >= 0) & (z <= nz - 1) & (y >= 0) & (y <= ny - 1) & (x >= 0) & (x <= nx - 1)
-    zi = np.clip(np.where(ok, z, 0.0).astype(np.int64), 0, nz - 2)
-    yi = np.clip(np.where(ok, y, 0.0).astype(np.int64), 0, ny - 2)
-    xi = np.clip(np.where(ok, x, 0.0).astype(np.int64), 0, nx - 2)
-    fz = (z - zi).astype(np.float32)
-    fy = (y - yi).astype(np.float32)
-    fx = (x - xi).astype(np.float32)
-    base = zi
+    # integer corner (clamped so that the +1 neighbour exists) and fractions, per axis
+    lo = []
+    frac = []
+    for q, n in ((z, nz), (y, ny), (x, nx)):
+        qi = np.clip(q, 0, n - 2).astype(np.int64)  # NaN-free: outside points are masked
+        lo.append(qi)
+        frac.append((q - qi).astype(np.float32))
+    base = lo[0]
     base *= ny
-    base += yi
+    base += lo[1]
     base *= nx
-    base += xi
-    del zi, yi, xi
+    base += lo[2]
+    fz, fy, fx = frac
     sy, sz = nx, nx * ny
 
     def lerp_x(offset: int) -> np.ndarray:
-        lo = flat.take(base + offset).astype(np.float32, copy=False)
-        hi = flat.take(base + (offset + 1)).astype(np.float32, copy=False)
-        hi -= lo
-        hi *= fx
-        hi += lo
-        return hi
+        # shifted views of the flat array: no index arithmetic per corner
+        lo_v = flat[offset:].take(base).astype(np.float32, copy=False)
+        hi_v = flat[offset + 1:].take(base).astype(np.float32, copy=False)
+        hi_v -= lo_v
+        hi_v *= fx
+        hi_v += lo_v
+        return hi_v
 
     c00, c01 = lerp_x(0), lerp_x(sy)
     c01 -= c00
