@@ -19,7 +19,7 @@ def demo_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        assert main(["demo", "--out", str(out), "--grid", "96"]) == 0
+        assert main(["demo", "--out", str(out), "--grid", "96", "--no-movie"]) == 0
     paths = {k: out / v for k, v in {
         "projection": "midgut_01_projection.tif", "preview": "midgut_01_preview.png",
         "uv_layout": "midgut_01_uv_layout.png", "positions": "midgut_01_positions.tif",
