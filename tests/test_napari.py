@@ -600,6 +600,14 @@ def test_napari_opens_and_saves_through_the_plugin(viewer, tmp_path, keyframe, r
     layers = viewer.open(str(run_folder["path"]), plugin="tissuecarto")
     assert [ly.name for ly in layers] == ["volume", "wrapped", "projection c0", "projection c1"]
     assert viewer.dims.nsteps[0] == 3
+    # the dock widgets as napari's Plugins menu makes them (the viewer injected)
+    from tissuecarto.napari import MovieRunWidget, StepWidget
+
+    _, w1 = viewer.window.add_plugin_dock_widget("tissuecarto", "Open movie run")
+    _, w2 = viewer.window.add_plugin_dock_widget("tissuecarto", "Run a step")
+    assert isinstance(w1, MovieRunWidget) and isinstance(w2, StepWidget)
+    w2.set(step="project", source="wrapped", image="volume")
+    assert w2._source.choices == ("key", "wrapped") and "volume" in w2._image.choices
 
 
 def test_manifest_is_valid_and_discovered():

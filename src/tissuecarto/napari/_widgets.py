@@ -101,8 +101,8 @@ class _WorkerMixin:
         worker = create_worker(_guard(work), _start_thread=False, _ignore_errors=True)
 
         def yielded(v):
-            if isinstance(v, (int, np.integer)):
-                self._progress.value = int(v)
+            if isinstance(v, (int, np.integer)) and self._progress.max > 0:
+                self._progress.value = min(int(v), self._progress.max)
 
         def returned(result):
             try:
@@ -420,7 +420,7 @@ class StepWidget(Container, _WorkerMixin):
             self._status.value = ("registered" + (f", mean residual {float(res):.3g} µm"
                                                   if isinstance(res, (int, float)) else ""))
 
-        return self._start(work, done, total=1, label="register")
+        return self._start(work, done, total=0, label="register")  # busy bar
 
     def _run_wrap(self):
         src_layer = self._layer(self._source.value, "source surface (keyframe)")
@@ -451,7 +451,7 @@ class StepWidget(Container, _WorkerMixin):
             self._status.value = (f"wrapped {len(meshes)} frame(s) by {method}; "
                                   f"max target→wrapped {worst:.3g} µm")
 
-        return self._start(work, done, total=1, label=f"wrap ({method})")
+        return self._start(work, done, total=0, label=f"wrap ({method})")  # busy bar
 
     def _run_project(self):
         mesh_layer = self._layer(self._source.value, "source surface")
