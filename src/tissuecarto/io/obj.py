@@ -212,24 +212,29 @@ def _float_block(block: tuple[bytes, int], key: bytes, allowed_cols) -> np.ndarr
         _, per_line = _tokens_per_line(np.frombuffer(blk.translate(_KEYWORD_BLANK), np.uint8))
         if np.any(per_line != cols):
             raise _Fallback
-    vals = _parse_floats(blk.translate(_KEYWORD_BLANK))
-    if vals.size != n * cols:
+    # every line is now "key x y ...": drop the keyword tokens and parse the rest at once
+    toks = blk.split()
+    if len(toks) != n * (cols + 1):
         raise _Fallback
-    return vals.reshape(n, cols)
+    del toks[::cols + 1]
+    return _parse_floats(toks).reshape(n, cols)
 
 
-def _parse_floats(text: bytes) -> np.ndarray:
+def _parse_floats(tokens: list[bytes]) -> np.ndarray:
     if _try_array is not None:
         try:
-            return _try_array(text.split(), dtype=np.float64)
+            return _try_array(tokens, dtype=np.float64)
         except (ValueError, TypeError, OverflowError):
             raise _Fallback from None
     with warnings.catch_warnings():  # pragma: no cover - without fastnumbers
         warnings.simplefilter("error")
         try:
-            return np.fromstring(text, dtype=np.float64, sep=" ")
+            vals = np.fromstring(b" ".join(tokens), dtype=np.float64, sep=" ")
         except (ValueError, DeprecationWarning):
             raise _Fallback from None
+    if vals.size != len(tokens):  # pragma: no cover
+        raise _Fallback
+    return vals
 
 
 def _is_digit(x: np.ndarray) -> np.ndarray:
