@@ -134,6 +134,13 @@ def test_euler_genus_boundary_loops(make, chi, genus, loops):
         assert 3 * m.n_faces == 2 * len(e)
 
 
+def test_genus_ignores_unreferenced_vertices():
+    m = icosphere(1)
+    extra = Mesh(np.vstack([m.vertices, [[5.0, 5.0, 5.0]]]), m.faces)
+    assert extra.genus() == 0 and extra.euler_characteristic() == 2
+    assert extra.remove_unreferenced().n_vertices == m.n_vertices
+
+
 def test_boundary_loops_are_closed_oriented_cycles():
     m = annulus(30, 5)
     loops = m.boundary_loops()

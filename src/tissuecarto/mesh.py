@@ -238,7 +238,8 @@ class Mesh:
 
     def genus(self) -> int:
         """Genus from the Euler characteristic, per connected component summed: (2 - chi - b)/2."""
-        ncomp = int(self.connected_components().max() + 1) if self.n_faces else 0
+        # components of the faces only: unreferenced vertices are no surfaces
+        ncomp = len(np.unique(self.connected_components()[self.faces.ravel()])) if self.n_faces else 0
         b = len(self.boundary_loops())
         return int(round((2 * ncomp - self.euler_characteristic() - b) / 2))
 
