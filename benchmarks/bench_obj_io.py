@@ -42,12 +42,13 @@ for path in sys.argv[2:]:
         t = time.perf_counter()
         m = tcmesh.ObjMesh.read_obj(path)
         ts.append(time.perf_counter() - t)
-    print(path, statistics.median(ts), len(m.vertices), len(m.faces))
+    print(path, statistics.median(ts), min(ts), len(m.vertices), len(m.faces))
 """
 
 
-def timed(fn, repeats: int) -> tuple[float, float]:
-    """Median wall-clock and CPU seconds of ``fn()`` over ``repeats`` calls (after one warm-up)."""
+def timed(fn, repeats: int) -> tuple[float, float, float]:
+    """Median wall-clock, median CPU and minimum wall-clock seconds of ``fn()`` over ``repeats``
+    calls (after one warm-up). On a loaded machine the minimum is the closest to an idle run."""
     fn()
     wall, cpu = [], []
     for _ in range(repeats):
@@ -55,7 +56,7 @@ def timed(fn, repeats: int) -> tuple[float, float]:
         fn()
         wall.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
-    return statistics.median(wall), statistics.median(cpu)
+    return statistics.median(wall), statistics.median(cpu), min(wall)
 
 
 def main() -> int:
@@ -96,10 +97,11 @@ def main() -> int:
         rows.append(("write OBJ without UVs", w_plain, None))
         print(f"file with UVs: {uv_path.stat().st_size / 1e6:.2f} MB; round trip bit-exact: "
               f"{exact}")
-        print(f"{'tissuecarto':24s} {'median wall':>12s} {'median CPU':>11s}  target")
-        for name, (w, c), target in rows:
+        print(f"{'tissuecarto':24s} {'median wall':>12s} {'median CPU':>11s} {'min wall':>10s}"
+              "  target (median wall)")
+        for name, (w, c, lo), target in rows:
             tgt = f"<= {target:.2f} s {'ok' if w <= target else 'MISSED'}" if target else ""
-            print(f"{name:24s} {w * 1e3:9.1f} ms {c * 1e3:8.1f} ms  {tgt}")
+            print(f"{name:24s} {w * 1e3:9.1f} ms {c * 1e3:8.1f} ms {lo * 1e3:7.1f} ms  {tgt}")
 
         if args.no_reference or not REFVENV.exists():
             print("reference: skipped" + ("" if args.no_reference else f" ({REFVENV} absent)"))
@@ -113,13 +115,14 @@ def main() -> int:
             return 0
         ref = {}
         for line in res.stdout.strip().splitlines():
-            p, t = line.split()[:2]
-            ref[p] = float(t)
-        print(f"{'reference ObjMesh.read_obj':28s} {'median wall':>12s}  ratio ref/ours")
-        for label, p, ours in (("with UVs", uv_path, r_uv[0]), ("without UVs", plain_path,
-                                                                  r_plain[0])):
-            t = ref[str(p)]
-            print(f"  {label:26s} {t * 1e3:9.1f} ms  {t / ours:6.1f}x")
+            p, t, lo = line.split()[:3]
+            ref[p] = (float(t), float(lo))
+        print(f"{'reference ObjMesh.read_obj':28s} {'median wall':>12s} {'min wall':>10s}"
+              "  ratio ref/ours (median, min)")
+        for label, p, ours in (("with UVs", uv_path, r_uv), ("without UVs", plain_path, r_plain)):
+            t, lo = ref[str(p)]
+            print(f"  {label:26s} {t * 1e3:9.1f} ms {lo * 1e3:7.1f} ms  {t / ours[0]:6.1f}x "
+                  f"{lo / ours[2]:6.1f}x")
     return 0
 
 
