@@ -267,11 +267,14 @@ def _register_then_wrap(start: Mesh, target: Mesh, keyframe: Mesh, kind: str,
     from .registration import register
 
     scale, shear = _REGISTER_KINDS[kind]
+    # point-to-point ICP: point-to-plane leaves sliding along the surface unconstrained, and
+    # that sliding is exactly the drift of the pattern that a movie must avoid
     if initial is None:  # consecutive frames: the inertia alignment nearest the identity
         T, info = register(start, target, scale=scale, shear=shear, prealign=True,
-                           choose="minimal")
+                           choose="minimal", point_to_plane=False)
     else:
-        T, info = register(start, target, scale=scale, shear=shear, initial=initial)
+        T, info = register(start, target, scale=scale, shear=shear, initial=initial,
+                           point_to_plane=False)
     step, _ = _resolve("shrinkwrap")
     wrapped, extra = step(start.transform(T), target, keyframe=keyframe,
                           **_step_options(step, "shrinkwrap", options))
