@@ -567,21 +567,37 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
                 ndimage.spline_filter(vol.data[c], order=order, output=np.float32)
                 for c in range(n_c)]
     # pixel chunks small enough for the caches: every step below is a vectorized pass
+    # per-face corner positions and normals side by side: one gather per pixel chunk
+    face_vals = np.ascontiguousarray(np.concatenate(
+        [mesh.vertices[mesh.faces].reshape(-1, 9), nvals[nfaces].reshape(-1, 9)], axis=1).T)
+    # (18, m): row 3k+d is coordinate d of corner k, positions then normals
+    shift = (-origin * inv_vs).astype(np.float32)
+    scale = inv_vs.astype(np.float32)
+
     def work(sl: slice) -> int:
-        faces = raster.faces[sl]
-        bary = raster.bary[sl]
         pix = raster.pixels[sl]
-        pos = _blend(mesh.vertices, mesh.faces[faces], bary)  # (q, 3) float64, µm
-        nrm = _blend(nvals, nfaces[faces], bary)
-        norm = np.sqrt(np.einsum("pd,pd->p", nrm, nrm))[:, None]
-        nrm /= np.where(norm > 0, norm, 1.0)
-        pos_img[:, pix] = pos.T
-        nrm_img[:, pix] = nrm.T
-        base = ((pos - origin) * inv_vs).T  # (3, q) voxel coordinates of the surface
-        step = (nrm * inv_vs).T
+        b0, b1, b2 = np.ascontiguousarray(raster.bary[sl].T)
+        fv = face_vals.take(raster.faces[sl], axis=1)  # (18, q) contiguous rows
+        out = np.empty((6, len(pix)))
+        for d in range(6):  # x, y, z of the position, then of the normal: a blend per row
+            k = d if d < 3 else d + 6
+            np.multiply(fv[k], b0, out=out[d])
+            out[d] += fv[k + 3] * b1
+            out[d] += fv[k + 6] * b2
+        pn, nr = out[:3], out[3:]
+        norm = np.sqrt(nr[0] * nr[0] + nr[1] * nr[1] + nr[2] * nr[2])
+        nr /= np.where(norm > 0, norm, 1.0)
+        pos = pn.astype(np.float32)  # (3, q), µm
+        nrm = nr.astype(np.float32)
+        for d in range(3):  # row by row: the fast scatter path
+            pos_img[d, pix] = pos[d]
+            nrm_img[d, pix] = nrm[d]
+        # voxel coordinates in float32 (3e-5 voxel resolution at 500 voxels)
+        base = pos * scale[:, None] + shift[:, None]
+        step = nrm * scale[:, None]
         for c in range(n_c):
             for k, o in enumerate(offs):
-                coords = base + o * step
+                coords = base + np.float32(o) * step
                 if order == 1:
                     data[c, k, pix] = sample_trilinear(channels[c], coords)
                 else:
