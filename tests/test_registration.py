@@ -476,3 +476,22 @@ def test_inertia_gaps_are_relative_to_each_set(gut):
     T, info = align_by_inertia(1e-3 * v, 1e3 * v @ R.T, return_info=True)
     assert info["kind"] == "distinct"
     np.testing.assert_allclose(apply(T, 1e-3 * v), 1e3 * v @ R.T, atol=1e-6 * 1e3)
+
+
+def test_procrustes_property_random_similarities():
+    hypothesis = pytest.importorskip("hypothesis")
+    st = hypothesis.strategies
+
+    @hypothesis.settings(max_examples=40, deadline=None)
+    @hypothesis.given(seed=st.integers(0, 2**31 - 1), s=st.floats(0.05, 20.0),
+                      n=st.integers(4, 60))
+    def check(seed, s, n):
+        rng = np.random.default_rng(seed)
+        X = rng.normal(size=(n, 3)) * rng.uniform(0.1, 100)
+        T = similarity(Rotation.random(random_state=seed).as_matrix(), s, rng.normal(size=3) * 50)
+        est = procrustes(X, apply(T, X))
+        scale_ = np.abs(X).max() * s + 50
+        np.testing.assert_allclose(apply(est, X), apply(T, X), atol=1e-9 * scale_)
+        assert np.linalg.det(est[:3, :3]) > 0
+
+    check()
