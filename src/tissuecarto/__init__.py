@@ -2,11 +2,13 @@
 
 __version__ = "0.1.0"
 
+from .config import MovieConfig, load_config
 from .errors import ConfigError, MeshFormatError, TissuecartoError, VolumeFormatError
 from .io import read_mesh, write_mesh
 from .io.outputs import write_projection
 from .io.volumes import Volume, normalize_quantiles, read_volume, subsample
 from .mesh import Mesh
+from .movie import MovieRun, run_movie
 from .moebius import moebius_step, wrap_moebius, wrap_via_cylinder, wrap_via_disk, wrap_via_sphere
 from .parametrize import (ParametrizationWarning, map_to_annulus, map_to_disk, map_to_sphere,
                           stereographic_to_plane, stereographic_to_sphere)
@@ -20,6 +22,7 @@ from .segmentation import (Segmentation, SegmentationError, TopologyWarning,
                            mesh_from_segmentation, movie_limits, normalize_movie, segment_frame,
                            segment_movie)
 from .smoothing import smooth_laplacian, smooth_taubin, smooth_vertex_field
+from .synthetic import SyntheticMovie, correspondence_error, synthetic_movie, uv_drift
 from .uv import (cylindrical_uv, flipped_triangles, make_uv, planar_uv, repair_uv,
                  spherical_uv, uv_islands, uv_mask)
 from .wrapping import (FlippedNormalsWarning, cover, fit_surface, flipped_faces, shrinkwrap,
@@ -27,6 +30,14 @@ from .wrapping import (FlippedNormalsWarning, cover, fit_surface, flipped_faces,
 
 __all__ = [
     "__version__",
+    "MovieConfig",
+    "MovieRun",
+    "SyntheticMovie",
+    "correspondence_error",
+    "load_config",
+    "run_movie",
+    "synthetic_movie",
+    "uv_drift",
     "ParametrizationWarning",
     "map_to_annulus",
     "map_to_disk",
