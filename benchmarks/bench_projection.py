@@ -72,19 +72,23 @@ def build_inputs():
     return uv_mesh, Volume(data, voxel_size=(1.0, 1.0, 1.0), name="random")
 
 
-def timed_project(mesh, vol, repeats):
-    times, raster_times = [], []
+def timed_project(mesh, vol, repeats, workers=None):
+    """Median wall time of rasterization + projection, of the rasterization alone, all wall
+    times, and the median CPU time of the process (all threads)."""
+    times, raster_times, cpu = [], [], []
     for _ in range(repeats):
+        c0 = time.process_time()
         t0 = time.perf_counter()
-        r = rasterize_uv(mesh, GRID)
+        r = rasterize_uv(mesh, GRID, workers=workers)
         t1 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FlippedUVWarning)
-            project(mesh, vol, offsets=OFFSETS, grid=GRID, raster=r)
+            project(mesh, vol, offsets=OFFSETS, grid=GRID, raster=r, workers=workers)
         t2 = time.perf_counter()
+        cpu.append(time.process_time() - c0)
         raster_times.append(t1 - t0)
         times.append(t2 - t0)
-    return statistics.median(times), statistics.median(raster_times), times
+    return statistics.median(times), statistics.median(raster_times), times, statistics.median(cpu)
 
 
 def peak_memory(mesh, vol):
@@ -134,10 +138,16 @@ def main(argv=None) -> int:
     with warnings.catch_warnings():  # warm-up (imports, caches)
         warnings.simplefilter("ignore", FlippedUVWarning)
         project(mesh, vol, offsets=OFFSETS, grid=256)
-    med, med_r, times = timed_project(mesh, vol, args.repeats)
-    print(f"project grid {GRID}, {len(OFFSETS)} layers, 1 channel: median {med:.3f} s "
-          f"(rasterization {med_r:.3f} s) over {args.repeats} runs "
-          f"[{', '.join(f'{t:.3f}' for t in times)}]; target <= 0.5 s")
+    for workers in (None, 1):
+        med, med_r, times, cpu = timed_project(mesh, vol, args.repeats, workers)
+        label = "default threads" if workers is None else "1 thread"
+        print(f"project grid {GRID}, {len(OFFSETS)} layers, 1 channel ({label}): median "
+              f"{med:.3f} s wall (rasterization {med_r:.3f} s), CPU {cpu:.3f} s, over "
+              f"{args.repeats} runs [{', '.join(f'{t:.3f}' for t in times)}]; target <= 0.5 s")
+        if workers is None:
+            med_default = med
+        print(f"  load average now {os.getloadavg()[0]:.2f}")
+    med = med_default
     extra, out_bytes, proj = peak_memory(mesh, vol)
     budget = 4 * out_bytes
     print(f"peak memory above the volume: {extra / 2**20:.1f} MiB; outputs {out_bytes / 2**20:.1f} "
