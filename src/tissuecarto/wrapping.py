@@ -365,8 +365,8 @@ def untangle(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None, ri
 
 
 def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None = None,
-          max_rounds: int = 4, locator: SurfaceLocator | None = None
-          ) -> tuple[Mesh, np.ndarray]:
+          max_rounds: int = 4, locator: SurfaceLocator | None = None,
+          reject_flipped: bool = True) -> tuple[Mesh, np.ndarray]:
     """Make a mesh lying on ``target`` cover it: insert vertices where it misses the target.
 
     Target vertices farther than ``threshold`` (µm) from the mesh are the misses. Each round,
@@ -387,8 +387,10 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
         Suppression radius (µm) among misses of one round; default ``4 * threshold``.
     max_rounds : int
     locator : SurfaceLocator, optional
-        Prebuilt closest-point structure of ``target``. Insertions whose new triangles would be
-        flipped against the target (see :func:`flipped_faces`) are not made.
+        Prebuilt closest-point structure of ``target``.
+    reject_flipped : bool
+        Skip insertions whose new triangles would be flipped against the target (see
+        :func:`flipped_faces`); otherwise make them and leave the untangling to the caller.
 
     Returns
     -------
@@ -429,7 +431,8 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
         # the 3 new faces of insertion i are rows m0 + i, m0 + p + i, m0 + 2p + i
         p = len(pick)
         m0 = trial.n_faces - 3 * p
-        bad = _flipped_subset(trial, target, tloc, np.arange(m0, trial.n_faces))
+        bad = _flipped_subset(trial, target, tloc, np.arange(m0, trial.n_faces)) \
+            if reject_flipped else np.zeros(0, dtype=np.int64)
         if len(bad):
             good = np.ones(p, dtype=bool)
             good[(bad - m0) % p] = False
@@ -743,14 +746,23 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
     fit, _ = untangle(fit, target, loc, flipped=flips)
     info["inserted_vertices"] = 0
+    left = 0
     if cover_threshold is not None and np.isfinite(cover_threshold):
+        # insert vertices at missed target points; untangle around them with them fixed
         fit, inserted = cover(fit, target, threshold=cover_threshold, max_rounds=cover_rounds,
-                              locator=loc)
+                              locator=loc, reject_flipped=False)
+        flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
+        fit, left = untangle(fit, target, loc, fixed=inserted, flipped=flips)
+        if left:
+            # a fold remains next to an inserted vertex: let those move too, then cover again
+            # with only insertions that do not fold
+            fit, left = untangle(fit, target, loc, rings=3, max_rounds=8)
+            fit, more = cover(fit, target, threshold=cover_threshold, max_rounds=1,
+                              locator=loc, reject_flipped=True)
+            inserted = np.concatenate([inserted, more])
         info["inserted_vertices"] = len(inserted)
-    flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
-    fixed = np.arange(fit.n_vertices - info["inserted_vertices"], fit.n_vertices)
-    fit, left = untangle(fit, target, loc, fixed=fixed, flipped=flips)
-    if left:  # let the inserted vertices move as well
-        fit, left = untangle(fit, target, loc, rings=3, max_rounds=8)
+    else:
+        flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
+        fit, left = untangle(fit, target, loc, flipped=flips)
     info["flipped_faces"] = left
     return fit, info
