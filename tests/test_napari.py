@@ -43,6 +43,9 @@ from tissuecarto.napari import (
 from tissuecarto.uv import cylindrical_uv
 
 ROOT = Path(__file__).resolve().parents[1]
+# pydantic-v1-style deprecations raised inside napari's and npe2's own modules
+pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning:pydantic"),
+              pytest.mark.filterwarnings("ignore::DeprecationWarning:npe2")]
 VOXEL = (4.0, 3.0, 3.0)
 SHIFT = np.array([0.0, 6.0, 0.0])  # µm per frame, = 2 voxels along y
 N_FRAMES = 3
