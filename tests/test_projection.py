@@ -188,6 +188,18 @@ def test_flipped_triangles_warn_and_are_deterministic():
     np.testing.assert_array_equal(a.positions, b.positions)
 
 
+def test_nan_uv_faces_are_left_out():
+    mesh = grid_mesh()
+    uv = mesh.uv.copy()
+    uv[5] = np.nan  # a vertex on the bottom edge, in 3 faces
+    with pytest.warns(FlippedUVWarning, match="3 face"):
+        r = rasterize_uv(mesh.replace(uv=uv), 21)
+    full = rasterize_uv(mesh, 21)
+    bad = np.flatnonzero(np.isnan(uv[mesh.uv_faces]).any(axis=(1, 2)))
+    assert not np.isin(r.faces, bad).any()
+    assert 0 < full.mask.sum() - r.mask.sum() < 21 * 21 / 10
+
+
 def test_shared_edges_claimed_once():
     mesh = grid_mesh(n=3)  # UV vertices at multiples of 0.5: pixel centres on shared edges
     r = rasterize_uv(mesh, 5)

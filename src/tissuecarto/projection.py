@@ -57,8 +57,9 @@ _PIXEL_CHUNK = 1 << 15  # pixels per sampling chunk
 
 
 class FlippedUVWarning(UserWarning):
-    """The UV map has flipped or degenerate triangles; the projection is still made (and
-    deterministic), but the map folds over itself there."""
+    """The UV map has flipped or degenerate triangles (or faces with NaN/inf UVs, which are
+    left out); the projection is still made (and deterministic), but the map folds over itself
+    there."""
 
 
 # ----------------------------------------------------------------------------- UV grid
@@ -270,7 +271,19 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0,
     if not margin >= 0:
         raise ValueError(f"margin must be >= 0, got {margin}")
     n1 = grid - 1
-    uv, tf, copy_face = _wrapped_copies(mesh.uv, mesh.uv_faces)
+    finite = np.isfinite(mesh.uv).all(axis=1)
+    uv_faces = mesh.uv_faces
+    if not finite.all():
+        keep = finite[uv_faces].all(axis=1)
+        warnings.warn(f"mesh {mesh.name!r}: {int((~keep).sum())} face(s) with NaN/inf UV "
+                      f"coordinates are left out of the map", FlippedUVWarning, stacklevel=2)
+        kept = np.flatnonzero(keep)
+        uv_faces = uv_faces[kept]
+    else:
+        kept = None
+    uv, tf, copy_face = _wrapped_copies(np.where(finite[:, None], mesh.uv, 0.0), uv_faces)
+    if kept is not None:
+        copy_face = kept[copy_face]
     # pixel coordinates: row = (1 - v) * (n - 1), col = u * (n - 1)
     pr = (1.0 - uv[:, 1]) * n1
     pc = uv[:, 0] * n1
