@@ -417,6 +417,8 @@ def test_projection_tiff_reader_and_writer_keep_calibration(tmp_path, run_folder
 # ---------------------------------------------------------------------------- widgets
 def _check_screenshot(viewer, qtbot):
     """The 3D canvas shows the checkerboard surface inside the volume: not blank."""
+    from tissuecarto.napari._widgets import frame_view_on
+
     for ly in viewer.layers:
         if ly.name.startswith("projection"):
             ly.visible = False
@@ -424,7 +426,7 @@ def _check_screenshot(viewer, qtbot):
     assert viewer.dims.ndisplay == 3
     camera = viewer.scene.camera if hasattr(viewer, "scene") else viewer.camera  # napari 0.9
     camera.angles = (10, -30, 60)
-    viewer.reset_view()
+    frame_view_on(viewer, viewer.layers["wrapped"])
     viewer.dims.set_current_step(0, 1)
     qtbot.wait(100)
     img = viewer.screenshot(canvas_only=True, flash=False)

@@ -36,7 +36,8 @@ from ._runfolder import MovieRun, read_movie_run
 if TYPE_CHECKING:  # pragma: no cover
     import napari
 
-__all__ = ["MovieRunWidget", "StepWidget", "frame_volume", "image_volume", "surface_meshes"]
+__all__ = ["MovieRunWidget", "StepWidget", "frame_view_on", "frame_volume", "image_volume",
+           "surface_meshes"]
 
 AXIS_LABELS = ("frame", "z", "y", "x")
 
@@ -190,6 +191,7 @@ class MovieRunWidget(Container, _WorkerMixin):
         self._viewer.dims.axis_labels = AXIS_LABELS[-self._viewer.dims.ndim:]
         self._viewer.dims.set_current_step(0, 0)
         self._viewer.dims.ndisplay = 3  # a surface movie is seen whole in 3D
+        frame_view_on(self._viewer, self.surface_layer)
         self._status.value = f"{run.n_frames} frames from {run.path}"
 
     def recolor(self, field: str | None = None):
@@ -221,6 +223,28 @@ class MovieRunWidget(Container, _WorkerMixin):
         layer.data = data
         layer.colormap = kwargs["colormap"]
         layer.contrast_limits = kwargs["contrast_limits"]
+
+
+def _camera(viewer):
+    return viewer.scene.camera if hasattr(viewer, "scene") else viewer.camera  # napari >= 0.9
+
+
+def frame_view_on(viewer, layer) -> None:
+    """Centre and zoom the camera on ``layer`` (projections and volumes can be larger than the
+    surface and make napari's reset view show it small)."""
+    viewer.reset_view()
+    disp = list(viewer.dims.displayed)
+    ext = np.asarray(layer.extent.world, dtype=np.float64)
+    world = np.asarray(viewer.layers.extent.world, dtype=np.float64)
+    if ext.shape[1] != world.shape[1]:
+        return
+    size = float(np.max(ext[1, disp] - ext[0, disp]))
+    whole = float(np.max(world[1, disp] - world[0, disp]))
+    if size <= 0 or whole <= 0:
+        return
+    cam = _camera(viewer)
+    cam.center = tuple((ext[0, disp] + ext[1, disp]) / 2)
+    cam.zoom = cam.zoom * whole / size * 0.95
 
 
 # ---------------------------------------------------------------------------- layer access
