@@ -19,10 +19,14 @@ Prints medians. Parts:
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 from scipy import ndimage as ndi
@@ -30,9 +34,11 @@ from scipy.special import erfc
 
 from tissuecarto.geometry import SurfaceLocator
 from tissuecarto.segmentation import (
+    _block_mean,
     mesh_from_segmentation,
     normalize_movie,
     segment_frame,
+    working_factors,
 )
 from tissuecarto.synthetic import ellipsoid, synthetic_movie
 
@@ -67,7 +73,7 @@ def _render_solid(mesh, shape, vs, psf=1.0, noise=0.1, seed=0):
     return img.astype(np.float32)
 
 
-def bench_large(repeat: int, quick: bool) -> None:
+def bench_large(repeat: int, quick: bool, reference: str | None) -> None:
     shape = (200, 400, 250)
     vs = np.array([1.0, 0.5, 0.5])
     semi = np.array([80.0, 85.0, 50.0])
@@ -83,8 +89,9 @@ def bench_large(repeat: int, quick: bool) -> None:
     for label, kw in [("fresh threshold", {"init": "threshold"}),
                       ("fresh ellipsoid", {"init": "ellipsoid"}),
                       ("seeded by previous", {"init": prev})]:
-        ts, tm = [], []
+        ts, tm, cpu = [], [], []
         for _ in range(repeat):
+            c0 = time.process_time()
             t0 = time.perf_counter()
             seg = segment_frame(f1, vs, **kw)
             t1 = time.perf_counter()
@@ -92,15 +99,19 @@ def bench_large(repeat: int, quick: bool) -> None:
             t2 = time.perf_counter()
             ts.append(t1 - t0)
             tm.append(t2 - t1)
+            cpu.append(time.process_time() - c0)
         ev, eu = _voxel_error(mesh, truth1, vs)
         rows[label] = (seg.iterations, statistics.median(ts), statistics.median(tm),
-                       np.percentile(ev, 95), np.percentile(eu, 95), mesh.n_vertices,
-                       seg.factors)
+                       statistics.median(cpu), np.percentile(ev, 95), np.percentile(eu, 95),
+                       mesh.n_vertices, seg.factors)
     print(f"{'init':22s} {'iters':>5s} {'segment s':>9s} {'mesh s':>7s} {'total s':>7s} "
-          f"{'p95 vox':>7s} {'p95 µm':>7s} {'verts':>6s}  working factors")
-    for k, (it, ts, tm, ev, eu, nv, fac) in rows.items():
-        print(f"{k:22s} {it:5d} {ts:9.2f} {tm:7.2f} {ts + tm:7.2f} {ev:7.3f} {eu:7.3f} "
-              f"{nv:6d}  {fac}")
+          f"{'cpu s':>6s} {'p95 vox':>7s} {'p95 µm':>7s} {'verts':>6s}  working factors")
+    for k, (it, ts, tm, cpu_s, ev, eu, nv, fac) in rows.items():
+        print(f"{k:22s} {it:5d} {ts:9.2f} {tm:7.2f} {ts + tm:7.2f} {cpu_s:6.2f} {ev:7.3f} "
+              f"{eu:7.3f} {nv:6d}  {fac}")
+    print("(wall-clock medians; cpu s = process CPU time, less sensitive to other users' load)")
+    if reference:
+        bench_reference(reference, f1, vs, truth1, rows["fresh ellipsoid"][0], 2.0)
     if not quick:
         from skimage.segmentation import morphological_chan_vese
 
@@ -112,6 +123,63 @@ def bench_large(repeat: int, quick: bool) -> None:
         print(f"for scale: one scikit-image Chan-Vese iteration at full resolution takes "
               f"{dt:.2f} s ({it} iterations: ~{it * dt:.0f} s before meshing)")
     print(f"(load after: {_load()})")
+
+
+# The reference's own segmentation path (its tutorials): Chan-Vese from an ellipsoid for a
+# fixed number of iterations on a subsampled volume, igl marching cubes with Gaussian smoothing,
+# scaled by the voxel size. Its pymeshlab remeshing step is left out (the reference venv has no
+# pymeshlab; the step reprojects onto the marching-cubes surface, so accuracy is unchanged).
+_REF_SCRIPT = r"""
+import json, sys, time
+import numpy as np
+from blender_tissue_cartography import morphsnakes as ms, remesh as tcremesh
+work = np.load(sys.argv[1]); a = json.loads(sys.argv[2])
+wvs = np.array(a["wvs"]); off = np.array(a["offset"])
+out = {}
+for n_iter in a["iterations"]:
+    c0 = time.process_time()
+    t0 = time.perf_counter()
+    ls = ms.ellipsoid_level_set(work.shape, semi_axis=[0.3 * s for s in work.shape])
+    seg = ms.morphological_chan_vese(work, n_iter, init_level_set=ls, smoothing=1)
+    t1 = time.perf_counter()
+    # as float: the reference blurs in the array's dtype, an int8 mask would be truncated
+    v, f = tcremesh.marching_cubes(seg.astype(np.float32), isovalue=0.5, sigma_smoothing=1)
+    vv = np.asarray(v * wvs + off, dtype=float)
+    t2 = time.perf_counter()
+    np.save(a["out"] + f"_{n_iter}.npy", vv)
+    out[n_iter] = [t1 - t0, t2 - t1, len(vv), time.process_time() - c0]
+print(json.dumps(out))
+"""
+
+
+def bench_reference(python: str, img, vs, truth, our_iterations: int, edge: float) -> None:
+    """Side by side with blender-tissue-cartography's segmentation path (run in its venv)."""
+    f = working_factors(img.shape, vs, 1_000_000)
+    work = _block_mean(img, f)
+    wvs = np.asarray(vs) * np.asarray(f)
+    offset = (np.asarray(f) - 1) / 2.0 * np.asarray(vs)  # block centres, as for ours
+    iters = sorted({our_iterations, 50})
+    with tempfile.TemporaryDirectory() as tmp:
+        np.save(Path(tmp) / "work.npy", work)
+        args = {"wvs": wvs.tolist(), "offset": offset.tolist(), "iterations": iters,
+                "edge": edge, "out": str(Path(tmp) / "verts")}
+        res = subprocess.run([python, "-W", "ignore", "-c", _REF_SCRIPT,
+                              str(Path(tmp) / "work.npy"), json.dumps(args)],
+                             capture_output=True, text=True, check=False)
+        if res.returncode != 0:
+            print(f"reference run failed: {res.stderr.strip().splitlines()[-1:]}")
+            return
+        times = json.loads(res.stdout.strip().splitlines()[-1])
+        print(f"reference (blender-tissue-cartography 0.0.5) on the same working grid {f}, "
+              f"ellipsoid init, fixed iterations:")
+        for n in iters:
+            seg_t, mesh_t, nv, cpu_t = times[str(n)]
+            v = np.load(Path(tmp) / f"verts_{n}.npy")
+            d, _, cp, _ = SurfaceLocator(truth.vertices, truth.faces).query(v)
+            ev = np.linalg.norm((v - cp) / np.asarray(vs), axis=1)
+            print(f"  {n:3d} iterations: segment {seg_t:6.2f} s, marching cubes {mesh_t:6.2f} s, "
+                  f"total {seg_t + mesh_t:6.2f} s (cpu {cpu_t:5.2f} s), p95 {np.percentile(ev, 95):.3f} vox "
+                  f"({np.percentile(d, 95):.3f} µm), {nv} vertices")
 
 
 def bench_movies(n_frames: int) -> None:
@@ -161,12 +229,16 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=6)
     ap.add_argument("--quick", action="store_true", help="one repeat, no full-res baseline")
     ap.add_argument("--skip-large", action="store_true")
+    ap.add_argument("--reference", default="/work/refvenv/bin/python", metavar="PYTHON",
+                    help="python of a venv with blender-tissue-cartography for the side by "
+                         "side ('' to skip)")
     a = ap.parse_args(argv)
     if a.quick:
         a.repeat = 1
     print(f"python {sys.version.split()[0]}, {os.cpu_count()} cpus, load {_load()}")
     if not a.skip_large:
-        bench_large(a.repeat, a.quick)
+        ref = a.reference if a.reference and Path(a.reference).exists() else None
+        bench_large(a.repeat, a.quick, ref)
     bench_movies(a.frames)
     return 0
 
