@@ -73,9 +73,14 @@ def _check_on_target(report):
 def test_wrap_via_sphere_same_surface_rotated_is_exact():
     src = _egg()
     tgt = src.with_vertices(_rotate(src.vertices, 3))
-    w, rep = wrap_via_sphere(src, tgt)
+    w, rep = wrap_via_sphere(src, tgt, equalize=False)
     np.testing.assert_allclose(w.vertices, tgt.vertices, atol=1e-6)
     assert rep["overlap"] > 0.999
+    # the area-equalizing flow leaves an already even wrap almost where it is
+    we, _ = wrap_via_sphere(src, tgt, measure=False)
+    edge = np.mean(np.linalg.norm(tgt.vertices[tgt.edges[:, 0]] - tgt.vertices[tgt.edges[:, 1]],
+                                  axis=1))
+    assert np.max(np.linalg.norm(we.vertices - tgt.vertices, axis=1)) < 0.5 * edge
     assert w.faces is src.faces or np.array_equal(w.faces, src.faces)
 
 
@@ -96,8 +101,11 @@ def test_wrap_via_sphere_ground_truth_constriction_remeshed():
     tgt = _remesh(src.with_vertices(truth), 2.5)
     w, rep = wrap_via_sphere(src, tgt)
     mean, mx = _errors(w, truth, tgt)
-    assert mean <= 0.03 and mx <= 0.06
+    assert mean <= 0.02 and mx <= 0.06
     _check_on_target(rep)
+    # the density-equalizing flow is what brings it within bounds: without it the error is larger
+    w0, _ = wrap_via_sphere(src, tgt, equalize=False, measure=False)
+    assert _errors(w0, truth, tgt)[0] > mean
 
 
 def test_wrap_via_sphere_with_fit_covers_the_target():
@@ -140,9 +148,11 @@ def _tube():
                                   d))
 
 
-def test_wrap_via_cylinder_ground_truth_bent_tube():
+def test_wrap_via_cylinder_ground_truth_bent_and_constricted_tube():
     src = _tube()
-    truth = _rotate(Bend((math.pi / 2) / 120.0)(src.vertices, 1.0), 4)  # bent by 90 degrees
+    # constricted to half radius, bent by 90 degrees, rotated
+    truth = _rotate(Bend((math.pi / 2) / 120.0)(Constriction(-20.0, 5.0, 0.5)(src.vertices, 1.0),
+                                                 1.0), 4)
     tgt = _remesh(src.with_vertices(truth), 2.0)
     w, rep = wrap_via_cylinder(src, tgt, signal="curvature")
     mean, mx = _errors(w, truth, tgt)
@@ -165,7 +175,8 @@ def test_wrap_via_cylinder_matches_swapped_ends():
 
 def test_wrap_moebius_dispatch_and_errors():
     src = _egg()
-    w, rep = wrap_moebius(src, src.with_vertices(src.vertices + 1.0), measure=False)
+    w, rep = wrap_moebius(src, src.with_vertices(src.vertices + 1.0), equalize=False,
+                          measure=False)
     assert rep["domain"] == "sphere"
     np.testing.assert_allclose(w.vertices, src.vertices + 1.0, atol=1e-6)
     with pytest.raises(ValueError, match="same topology"):
@@ -208,12 +219,13 @@ def test_moebius_step_reuses_the_keyframe_map():
 
 
 @pytest.mark.skipif(not SHARED.exists(), reason="needs ../shared/data/midgut (full resolution)")
-def test_midgut_1_to_20_full_resolution_unfitted():
+def test_midgut_1_to_20_full_resolution():
     a, b = read_mesh(SHARED / "mesh_01.obj"), read_mesh(SHARED / "mesh_20.obj")
-    _, rep = wrap_via_sphere(a, b)
+    _, rep = wrap_via_sphere(a, b, fit=True)
     assert rep["overlap"] > 0.9
     assert rep["flipped_faces"] == 0
     assert rep["sphere_flipped"] == [0, 0]
     fid = rep["fidelity"]
     assert fid["wrapped_to_target"]["max"] < 1e-6
-    assert fid["target_to_wrapped"]["p95"] < 0.3
+    assert fid["target_to_wrapped"]["max"] <= 1.0
+    assert fid["target_to_wrapped"]["p95"] <= 0.3

@@ -34,6 +34,7 @@ from .rotation import align_circular, align_sphere
 
 __all__ = [
     "alignment_signal",
+    "equalize_area",
     "moebius_step",
     "wrap_moebius",
     "wrap_via_cylinder",
@@ -132,8 +133,96 @@ def _lookup_3d(domain_vertices: np.ndarray, faces: np.ndarray, points: np.ndarra
 # sphere
 # ----------------------------------------------------------------------------------------------
 
+def equalize_area(source: Mesh, target: Mesh, positions: np.ndarray, steps: int = 12,
+                  duration: float = 0.3, max_step: float = 4.0,
+                  locator: SurfaceLocator | None = None) -> np.ndarray:
+    """Slide a wrap's vertices over the target surface so that the source's area spreads
+    evenly over the target (a density-equalizing flow).
+
+    The density ``rho`` of source area per target area (source vertex areas deposited on the
+    target vertices by barycentric weights) diffuses on the target surface,
+    ``d rho / dt = Δ rho`` (implicit steps with the target's cotangent Laplacian, factorized
+    once), and every vertex moves with the velocity ``-grad rho / rho`` (the density-equalizing
+    maps of Choi & Rycroft 2018), interpolated continuously from the target's vertices, then
+    snaps back onto the target (closest point). Where a conformal wrap leaves part of the
+    target sparsely covered (a region the source's map compresses), vertices flow in from where
+    they crowd.
+
+    Parameters
+    ----------
+    source : Mesh
+        Supplies the connectivity and vertex areas (µm²).
+    target : Mesh
+        The target surface (µm).
+    positions : (n, 3) float64
+        The wrap's vertices, on the target surface.
+    steps : int
+        Number of flow steps.
+    duration : float
+        Total diffusion time in units of the target's ``area / 4π`` (µm²).
+    max_step : float
+        Largest displacement per step, in mean target edge lengths.
+    locator : SurfaceLocator, optional
+        Prebuilt closest-point structure of ``target``.
+
+    Returns
+    -------
+    (n, 3) float64
+        New positions on the target surface.
+    """
+    import igl as _igl
+    import scipy.sparse as sp
+
+    from .geometry import cotangent_laplacian, mass_matrix
+    from .parametrize import _spd_solver
+
+    y, g = target.vertices, target.faces
+    loc = locator or SurfaceLocator(y, g)
+    lap = cotangent_laplacian(y, g)
+    mass = mass_matrix(y, g).diagonal()
+    h = float(np.mean(np.linalg.norm(y[g[:, 0]] - y[g[:, 1]], axis=1)))
+    dt = duration * mass.sum() / (4 * np.pi) / max(int(steps), 1)
+    m = len(g)
+    grad = sp.csr_matrix(_igl.grad(y, g))
+    fa = target.face_areas
+    # face -> vertex averaging of gradients (area weighted), for a continuous velocity field
+    rows = g.ravel()
+    cols = np.repeat(np.arange(m), 3)
+    avg = sp.csr_matrix((np.repeat(fa, 3), (rows, cols)), shape=(len(y), m))
+    avg = sp.diags(1.0 / np.maximum(np.asarray(avg.sum(axis=1)).ravel(), 1e-300)) @ avg
+    ms = _vertex_areas(source.vertices, source.faces)
+    ms *= mass.sum() / ms.sum()
+    x = np.asarray(positions, dtype=np.float64).copy()
+    _, face, x, bary = loc.query(x)
+    dep = np.zeros(len(y))
+    for k in range(3):
+        np.add.at(dep, g[face, k], ms * bary[:, k])
+    rho = _spd_solver(sp.diags(mass) - (4 * h * h) * lap)(dep)  # de-noise the deposit
+    advance = _spd_solver(sp.diags(mass) - dt * lap)
+    for _ in range(int(steps)):
+        rho = advance(mass * rho)
+        gv = avg @ (grad @ rho).reshape(3, m).T  # (p, 3) vertex gradients
+        bary = np.clip(bary, 0.0, None)
+        bary /= bary.sum(axis=1, keepdims=True)
+        corners = g[face]
+        r = np.maximum(np.einsum("ij,ij->i", rho[corners], bary), 1e-6)
+        v = -dt * np.einsum("ij,ijk->ik", bary, gv[corners]) / r[:, None]
+        nv = np.linalg.norm(v, axis=1)
+        v *= (np.minimum(nv, max_step * h) / np.maximum(nv, 1e-300))[:, None]
+        _, face, x, bary = loc.query(x + v)
+    return x
+
+
+def _maybe_equalize(source, target, positions, equalize, options):
+    if not equalize:
+        return positions, None
+    locator = SurfaceLocator(target.vertices, target.faces)
+    return equalize_area(source, target, positions, locator=locator, **(options or {})), locator
+
+
 def wrap_via_sphere(source: Mesh, target: Mesh, *, signal: str = "area", l_max: int = 12,
-                    allow_reflection: bool = False, fit: bool = False,
+                    allow_reflection: bool = False, equalize: bool = True,
+                    equalize_options: dict | None = None, fit: bool = False,
                     fit_options: dict | None = None, source_map: SphereMap | None = None,
                     target_map: SphereMap | None = None, measure: bool = True
                     ) -> tuple[Mesh, dict]:
@@ -157,6 +246,12 @@ def wrap_via_sphere(source: Mesh, target: Mesh, *, signal: str = "area", l_max: 
         Spherical-harmonic band limit of the alignment.
     allow_reflection : bool
         Allow orientation-reversing alignments (a mirrored surface).
+    equalize : bool
+        After the alignment, spread the source's area evenly over the target by a
+        density-equalizing flow on the target (:func:`equalize_area`, ``equalize_options``):
+        better coverage where the conformal maps differ strongly (tube ends), at the price of
+        correspondences that are no longer conformal (and possibly a few flipped triangles,
+        which the fitting step untangles).
     fit : bool
         Follow with :func:`tissuecarto.wrapping.fit_surface` so that the result covers the
         target (``fit_options`` are passed on).
@@ -187,12 +282,15 @@ def wrap_via_sphere(source: Mesh, target: Mesh, *, signal: str = "area", l_max: 
     t_align = time.perf_counter() - t0 - t_map
     moved = sm.points @ rot.matrix.T
     positions = _lookup_3d(tm.points, target.faces, moved, target.vertices)
-    report = {"domain": "sphere", "overlap": rot.overlap, "reflected": rot.reflected,
+    positions, locator = _maybe_equalize(source, target, positions, equalize, equalize_options)
+    report = {"domain": "sphere", "equalized": bool(equalize), "overlap": rot.overlap,
+              "reflected": rot.reflected,
               "rotation": rot.matrix.tolist(),
               "sphere_flipped": [sm.n_flipped, tm.n_flipped],
               "sphere_coverage": [sm.coverage, tm.coverage],
               "seconds_maps": t_map, "seconds_alignment": t_align}
-    return _finish(source, target, positions, report, fit, fit_options, t0, measure=measure)
+    return _finish(source, target, positions, report, fit, fit_options, t0, locator=locator,
+                   measure=measure)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -218,7 +316,8 @@ def _smooth_signal(mesh: Mesh, values: np.ndarray, rounds: int = 2) -> np.ndarra
 
 def wrap_via_disk(source: Mesh, target: Mesh, *, method: str = "harmonic", center: bool = True,
                   signal: str = "area", n_r: int = 64, n_theta: int = 256,
-                  allow_reflection: bool = False, fit: bool = False,
+                  allow_reflection: bool = False, equalize: bool = True,
+                  equalize_options: dict | None = None, fit: bool = False,
                   fit_options: dict | None = None, source_map: DiskMap | None = None,
                   target_map: DiskMap | None = None, measure: bool = True
                   ) -> tuple[Mesh, dict]:
@@ -240,7 +339,8 @@ def wrap_via_disk(source: Mesh, target: Mesh, *, method: str = "harmonic", cente
     signal : {'area', 'curvature'}
     n_r, n_theta : int
         Polar grid of the alignment.
-    allow_reflection, fit, fit_options, source_map, target_map, measure
+    allow_reflection, equalize, equalize_options, fit, fit_options, source_map, target_map,
+    measure
         As in :func:`wrap_via_sphere`.
 
     Returns
@@ -259,9 +359,12 @@ def wrap_via_disk(source: Mesh, target: Mesh, *, method: str = "harmonic", cente
     rot = align_circular(ps, pt, radial_weights=r, allow_reflection=allow_reflection)
     moved = sm.uv @ rot.matrix.T
     positions = _lookup_3d(tm.uv, target.faces, moved, target.vertices)
+    positions, locator = _maybe_equalize(source, target, positions, equalize, equalize_options)
     report = {"domain": "disk", "overlap": rot.overlap, "angle": rot.angle,
-              "reflected": rot.reflected, "disk_flipped": [sm.n_flipped, tm.n_flipped]}
-    return _finish(source, target, positions, report, fit, fit_options, t0, measure=measure)
+              "reflected": rot.reflected, "disk_flipped": [sm.n_flipped, tm.n_flipped],
+              "equalized": bool(equalize)}
+    return _finish(source, target, positions, report, fit, fit_options, t0, locator=locator,
+                   measure=measure)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -299,7 +402,8 @@ def _swap_ends(am: AnnulusMap) -> AnnulusMap:
 
 def wrap_via_cylinder(source: Mesh, target: Mesh, *, signal: str = "area", n_r: int = 64,
                       n_theta: int = 256, swap_ends: bool = True,
-                      allow_reflection: bool = False, fit: bool = False,
+                      allow_reflection: bool = False, equalize: bool = True,
+                      equalize_options: dict | None = None, fit: bool = False,
                       fit_options: dict | None = None, source_map: AnnulusMap | None = None,
                       target_map: AnnulusMap | None = None, measure: bool = True
                       ) -> tuple[Mesh, dict]:
@@ -315,7 +419,8 @@ def wrap_via_cylinder(source: Mesh, target: Mesh, *, signal: str = "area", n_r: 
     ----------
     source, target : Mesh
         Meshes with two boundary loops each (µm).
-    signal, n_r, n_theta, allow_reflection, fit, fit_options, measure
+    signal, n_r, n_theta, allow_reflection, equalize, equalize_options, fit, fit_options,
+    measure
         As in :func:`wrap_via_disk`; ``n_r`` samples ``s``.
     swap_ends : bool
         Try both pairings of the boundary loops (default; else the shorter loops correspond).
@@ -348,10 +453,12 @@ def wrap_via_cylinder(source: Mesh, target: Mesh, *, signal: str = "area", n_r: 
     theta = rot.angle - theta if rot.reflected else theta + rot.angle
     moved = np.column_stack([sm.strip[:, 0], theta])
     positions = _strip_lookup(tm, moved, target.vertices)
+    positions, locator = _maybe_equalize(source, target, positions, equalize, equalize_options)
     report = {"domain": "annulus", "overlap": rot.overlap, "angle": rot.angle,
               "reflected": rot.reflected, "inner_radius": [sm.inner_radius, tm.inner_radius],
-              "annulus_flipped": [sm.n_flipped, tm.n_flipped]}
-    return _finish(source, target, positions, report, fit, fit_options, t0, measure=measure)
+              "annulus_flipped": [sm.n_flipped, tm.n_flipped], "equalized": bool(equalize)}
+    return _finish(source, target, positions, report, fit, fit_options, t0, locator=locator,
+                   measure=measure)
 
 
 # ----------------------------------------------------------------------------------------------
