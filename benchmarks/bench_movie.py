@@ -43,6 +43,7 @@ CASES = {
     # name: (shape, deformation preset, regime)
     "moderate-shrinkwrap": ("egg", "moderate", "shrinkwrap"),
     "large-moebius": ("egg", "large", "moebius"),
+    "large-shrinkwrap": ("egg", "large", "shrinkwrap"),
     "large_anisotropic-moebius": ("egg", "large_anisotropic", "moebius"),
     "moderate-auto": ("egg", "moderate", "auto"),
 }

@@ -169,3 +169,53 @@ def test_write_movie_files(tmp_path, small_movie):
     back = read_mesh(out["meshes"][2])
     np.testing.assert_allclose(back.vertices, small_movie.meshes[2].vertices)
     assert not list(tmp_path.rglob("*.part*"))
+
+
+def test_egg_is_closed_and_asymmetric():
+    from tissuecarto.synthetic import egg
+
+    e = egg(subdivisions=3)
+    assert e.is_closed() and e.genus() == 0 and _signed_volume(e) > 0
+    v = e.vertices - e.vertices.mean(0)
+    # no half-turn about the long axis maps it onto itself (an ellipsoid's would)
+    turned = v * [1, -1, -1]
+    d, _ = cKDTree(v).query(turned)
+    assert d.max() > 3.0
+
+
+def test_ground_truth_round_trip_and_movie_folder(tmp_path, small_movie):
+    from tissuecarto.config import load_config
+    from tissuecarto.synthetic import load_ground_truth, save_ground_truth, write_synthetic_movie
+
+    p = save_ground_truth(small_movie, tmp_path / "gt.npz")
+    back = load_ground_truth(p, small_movie.meshes)
+    pts = small_movie.meshes[1].vertices[:50]
+    np.testing.assert_allclose(back.ground_truth_map(pts, 1, 3),
+                               small_movie.ground_truth_map(pts, 1, 3))
+    np.testing.assert_array_equal(back.spot_positions(2), small_movie.spot_positions(2))
+    toml = write_synthetic_movie(tmp_path / "mv", movie=small_movie, regime="moebius", grid=64)
+    cfg = load_config(toml)
+    assert cfg.times == [0, 1, 2, 3] and cfg.regime == "moebius" and cfg.grid == 64
+    key = __import__("tissuecarto").read_mesh(cfg.keyframes[0].mesh)
+    assert key.has_uv and key.n_vertices == small_movie.meshes[0].n_vertices
+
+
+def test_well_mapped_excludes_the_poles_of_a_cylindrical_map(small_movie):
+    from tissuecarto.synthetic import keyframe_uv, well_mapped
+
+    key = keyframe_uv(small_movie, 0)
+    ok = well_mapped(small_movie.spots, small_movie, key, max_stretch=1.5)
+    x = small_movie.spot_positions(0)[:, 0]
+    x = (x - x.min()) / np.ptp(x)
+    assert 0 < ok.sum() < len(ok)
+    # the excluded points are near the ends of the long axis (the poles of the map)
+    assert np.all(np.abs(x[~ok] - 0.5) > np.median(np.abs(x[ok] - 0.5)))
+
+
+def test_uv_stretch_of_a_scaled_planar_map():
+    from tissuecarto.synthetic import uv_stretch
+
+    p = plane_patch((10.0, 6.0), 1.0)
+    uv = p.vertices[:, :2] * [0.1, 0.05]  # 0.1 per µm along x, 0.05 along y
+    s = uv_stretch(p.replace(uv=uv, uv_faces=p.faces))
+    np.testing.assert_allclose(s, 0.1)

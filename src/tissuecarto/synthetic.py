@@ -65,6 +65,7 @@ __all__ = [
     "save_ground_truth",
     "synthetic_movie",
     "uv_drift",
+    "uv_stretch",
     "well_mapped",
     "write_synthetic_movie",
 ]
@@ -873,23 +874,42 @@ folder = "out"
     return atomic_write_text(folder / "movie.toml", text)
 
 
+def uv_stretch(mesh: Mesh) -> np.ndarray:
+    """(m,) largest stretch of the UV map on each face: the largest singular value of the
+    Jacobian from the triangle (µm) to UV (map units per µm)."""
+    v = mesh.vertices[mesh.faces]
+    w = mesh.uv[mesh.uv_faces]
+    a, b = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+    la = np.maximum(np.linalg.norm(a, axis=1), 1e-300)
+    x = a / la[:, None]
+    bx = np.einsum("ij,ij->i", b, x)
+    y = b - bx[:, None] * x
+    by = np.maximum(np.linalg.norm(y, axis=1), 1e-300)
+    f1, f2 = w[:, 1] - w[:, 0], w[:, 2] - w[:, 0]
+    # J = F E^-1 with E = [[la, bx], [0, by]]
+    j11 = f1[:, 0] / la
+    j21 = f1[:, 1] / la
+    j12 = (f2[:, 0] - j11 * bx) / by
+    j22 = (f2[:, 1] - j21 * bx) / by
+    fro = j11**2 + j12**2 + j21**2 + j22**2
+    det = j11 * j22 - j12 * j21
+    return np.sqrt(0.5 * (fro + np.sqrt(np.maximum(fro**2 - 4 * det**2, 0.0))))
+
+
 def well_mapped(material: MaterialPoints, movie: SyntheticMovie, keyframe: Mesh,
                 key_index: int = 0, max_stretch: float = 2.0) -> np.ndarray:
     """(n,) bool: material points where the keyframe's UV map is well conditioned.
 
     A map from a closed surface to a rectangle is singular somewhere (the poles of a
     cylindrical or spherical map), and there one µm on the surface spans many pixels, so a
-    pixel drift is not a measure of the wrap. A point is kept where the UV scale of the
-    keyframe face it falls in, ``sqrt(uv area / surface area)``, is at most ``max_stretch``
-    times the area-weighted median scale over the mesh.
+    pixel drift is not a measure of the wrap. A point is kept where the largest stretch of
+    the keyframe face it falls in (:func:`uv_stretch`) is at most ``max_stretch`` times the
+    area-weighted median stretch over the mesh.
     """
-    from .geometry import signed_areas_2d
-
     pts = movie.positions(material, key_index)
     _, face, _, _ = SurfaceLocator(keyframe.vertices, keyframe.faces).query(pts)
     a3 = keyframe.face_areas
-    a2 = np.abs(signed_areas_2d(keyframe.uv, keyframe.uv_faces))
-    scale = np.sqrt(a2 / np.maximum(a3, 1e-300))
+    scale = uv_stretch(keyframe)
     order = np.argsort(scale)
     cum = np.cumsum(a3[order])
     median = scale[order][np.searchsorted(cum, cum[-1] / 2)]
