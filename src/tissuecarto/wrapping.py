@@ -58,6 +58,25 @@ def _graph_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
     return (sp.diags(d) - a).tocsr()
 
 
+def _mask(index: np.ndarray, n: int) -> np.ndarray:
+    m = np.zeros(n, dtype=bool)
+    m[index] = True
+    return m
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n, 3) area-weighted unit vertex normals (bincount instead of ``np.add.at``)."""
+    v = vertices
+    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    n = len(v)
+    out = np.zeros((n, 3))
+    for c in range(3):
+        for k in range(3):
+            out[:, k] += np.bincount(faces[:, c], weights=fn[:, k], minlength=n)
+    ln = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.divide(out, ln, out=np.zeros_like(out), where=ln > 0)
+
+
 def _adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
     i = faces.ravel()
     j = np.roll(faces, -1, axis=1).ravel()
@@ -409,7 +428,22 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
     out = mesh
     tv = target.vertices
     for _ in range(int(max_rounds)):
-        dist, face, _, bary = SurfaceLocator(out.vertices, out.faces).query(tv)
+        # prefilter with the nearest mesh vertex: a target vertex within ``threshold`` of the
+        # tangent plane there and near it is covered; the others get an exact query against
+        # the faces around their nearest few vertices
+        dist = np.zeros(len(tv))
+        face = np.zeros(len(tv), dtype=np.int64)
+        bary = np.zeros((len(tv), 3))
+        vn = _vertex_normals(out.vertices, out.faces)
+        _, near = cKDTree(out.vertices).query(tv)
+        off = np.abs(np.einsum("ij,ij->i", tv - out.vertices[near], vn[near]))
+        cand = np.flatnonzero(off > 0.5 * threshold)
+        if len(cand):
+            _, nn = cKDTree(out.vertices).query(tv[cand], k=min(8, out.n_vertices))
+            vm = _mask(np.unique(nn), out.n_vertices)
+            sub = np.flatnonzero(vm[out.faces].any(axis=1))
+            d_c, f_c, _, b_c = SurfaceLocator(out.vertices, out.faces[sub]).query(tv[cand])
+            dist[cand], face[cand], bary[cand] = d_c, sub[f_c], b_c
         far = np.flatnonzero(dist > threshold)
         if len(far) == 0:
             break
@@ -554,7 +588,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         queried = np.arange(n)
     pts = np.arange(len(tv))  # target vertices whose coverage is (re)measured this round
     prev_face = np.zeros(len(tv), dtype=np.int64)
-    from .geometry import face_normals, vertex_normals
+    from .geometry import face_normals
 
     c_all = np.zeros((n, 3))
     w_all = np.zeros(n)
@@ -562,7 +596,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         lam = float(stiff[min(it, len(stiff) - 1)])
         d_fwd, fface, c, _ = loc.query(x[queried])
         wf = np.ones(len(queried))
-        vn = vertex_normals(x, faces) if min_cos > -1.0 else None
+        vn = _vertex_normals(x, faces) if min_cos > -1.0 else None
         if vn is not None:
             cos = np.einsum("ij,ij->i", vn[queried], target.face_normals[fface])
             wf[(cos <= min_cos) & (d_fwd > 1e-9)] = 0.0
@@ -579,7 +613,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
             from scipy.spatial import cKDTree
 
             if vn is None:
-                vn = vertex_normals(x, faces)
+                vn = _vertex_normals(x, faces)
             _, near = cKDTree(x).query(tv)
             off = np.einsum("ij,ij->i", tv - x[near], vn[near])
             ok = np.abs(off) > coverage_threshold
@@ -598,7 +632,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         elif coverage > 0:
             # closest points on the part of the fit that moved (all of it in round one)
             moving = np.arange(len(faces)) if len(queried) == n else \
-                np.flatnonzero(np.isin(faces, queried).any(axis=1))
+                np.flatnonzero(_mask(queried, n)[faces].any(axis=1))
             sloc = SurfaceLocator(x, faces[moving])
             dist, sface, _, bary = sloc.query(tv[pts])
             gface = moving[sface]
@@ -659,7 +693,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         x[act] = _spd_solve(a_aa, rhs_a) if y is None else y
         info["rounds"].append(rnd)
         queried = act
-        touched = np.isin(faces, act).any(axis=1)
+        touched = _mask(act, n)[faces].any(axis=1)
         pts = np.flatnonzero(touched[prev_face])
     out = source.with_vertices(x)
     info["flipped_faces"] = None
@@ -742,7 +776,7 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     _, _, c, _ = loc.query(fit.vertices)
     fit = fit.with_vertices(c)
     # exact flip tests only where a face turned away from the source's normals or is new
-    ref_normals = source.vertex_normals
+    ref_normals = _vertex_normals(source.vertices, source.faces)
     flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
     fit, _ = untangle(fit, target, loc, flipped=flips)
     info["inserted_vertices"] = 0
