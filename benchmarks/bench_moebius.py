@@ -3,8 +3,9 @@ with the reference library (blender-tissue-cartography, in its own venv, via sub
 
 Usage: .venv/bin/python benchmarks/bench_moebius.py [--repeats 3] [--refvenv /work/refvenv]
 
-Prints median timings (s), the overlap of the aligned signals, fidelity both ways (µm) with and
-without the fitting step, flipped faces, and the ratio of the reference's time to ours.
+Prints median timings (s), the overlap of the aligned signals, fidelity both ways (µm) for the
+conformal wrap alone, with the density-equalizing flow, and with the fitting step, flipped faces,
+and the ratio of the reference's time to ours.
 """
 
 from __future__ import annotations
@@ -84,23 +85,26 @@ def main() -> int:
         src, tgt = DATA / f"mesh_{a:02d}.obj", DATA / f"mesh_{b:02d}.obj"
         s, t = read_mesh(src), read_mesh(tgt)
         print(f"midgut {a} -> {b}: {s.n_vertices} -> {t.n_vertices} vertices")
-        for fit in (False, True):
+        configs = [("conformal only", {"equalize": False, "fit": False}),
+                   ("+ equalize", {"equalize": True, "fit": False}),
+                   ("+ equalize + fit", {"equalize": True, "fit": True})]
+        medians = {}
+        for name, kw in configs:
             times, last = [], None
             for _ in range(args.repeats):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
                     t0 = time.perf_counter()
-                    w, rep = wrap_via_sphere(s, t, fit=fit, measure=False)
+                    w, rep = wrap_via_sphere(s, t, measure=False, **kw)
                     times.append(time.perf_counter() - t0)
                 last = (w, rep)
             w, rep = last
             fid = fidelity(w, t)
             flips = int(np.count_nonzero(flipped_faces(w, t)))
-            _row(f"tissuecarto fit={fit}", float(np.median(times)), rep["overlap"], fid, flips)
-            if not fit:
-                ours_unfitted = float(np.median(times))
-            else:
-                ours_fitted = float(np.median(times))
+            medians[name] = float(np.median(times))
+            _row(f"tissuecarto {name}", medians[name], rep["overlap"], fid, flips)
+        ours_unfitted = medians["+ equalize"]
+        ours_fitted = medians["+ equalize + fit"]
         if not args.no_reference:
             ref = run_reference(args.refvenv, src, tgt, s, t)
             if ref is not None:
