@@ -435,9 +435,11 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
         face = np.zeros(len(tv), dtype=np.int64)
         bary = np.zeros((len(tv), 3))
         vn = _vertex_normals(out.vertices, out.faces)
-        _, near = cKDTree(out.vertices).query(tv)
+        dnear, near = cKDTree(out.vertices).query(tv)
         off = np.abs(np.einsum("ij,ij->i", tv - out.vertices[near], vn[near]))
-        cand = np.flatnonzero(off > 0.5 * threshold)
+        side = out.vertices[out.faces[:, 1]] - out.vertices[out.faces[:, 0]]
+        mean_edge = float(np.linalg.norm(side, axis=1).mean())
+        cand = np.flatnonzero((off > 0.25 * threshold) | (dnear > 0.75 * mean_edge))
         if len(cand):
             _, nn = cKDTree(out.vertices).query(tv[cand], k=min(8, out.n_vertices))
             vm = _mask(np.unique(nn), out.n_vertices)
