@@ -595,11 +595,12 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
         bar = tqdm(total=len(todo), desc="wrap", unit="frame", disable=not progress)
         # keyframes themselves
         for t in [t for t in todo if t == frames[t].keyframe]:
-            from .metrics import fidelity
+            from .metrics import fidelity, flipped_uv_triangles
 
             fid = fidelity(pre.keyframes[t], pre.meshes[t]).as_dict()
+            flips = int(np.count_nonzero(flipped_uv_triangles(pre.keyframes[t])))
             save_wrap(t, pre.keyframes[t], {"regime": "keyframe", "fidelity": fid,
-                                            "score": _fidelity_score(fid), "flipped_uv": 0,
+                                            "score": _fidelity_score(fid), "flipped_uv": flips,
                                             "distortion": {"median": 0.0, "p95": 0.0},
                                             "seconds": 0.0})
             done["wrap"].append(t)
