@@ -710,7 +710,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
 
 def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
                     max_edge: float | None = None, refine_rounds: int = 2,
-                    cover_threshold: float | None = 0.5, cover_rounds: int = 1, **options
+                    cover_threshold: float | None = 0.3, cover_rounds: int = 1, **options
                     ) -> tuple[Mesh, dict]:
     """Propagation step of method ``"shrinkwrap"``: fit ``source`` (the previous frame's wrap)
     onto ``target``.
