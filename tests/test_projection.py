@@ -156,6 +156,18 @@ def test_orders_and_multichannel():
     assert np.nanmax(np.abs(p0.data - p1.data)) < 0.5 * np.abs(coef).sum() * 1.0
 
 
+def test_raster_cache_follows_the_uv_map():
+    mesh = grid_mesh()
+    vol, _, _ = linear_volume()
+    a = project(mesh, vol, grid=33)
+    moved = mesh.with_vertices(mesh.vertices + [0.5, 0.25, 1.0])  # same UV map, new frame
+    b = project(moved, vol, grid=33)
+    np.testing.assert_allclose(b.positions[0], a.positions[0] + 0.5, atol=1e-5)
+    shrunk = mesh.replace(uv=mesh.uv * 0.5)  # another UV map: another raster
+    c = project(shrunk, vol, grid=33)
+    assert c.mask.sum() == 17 * 17 and a.mask.sum() == 33 * 33
+
+
 def test_plain_array_needs_resolution():
     mesh = grid_mesh()
     with pytest.raises(ValueError, match="resolution"):

@@ -555,7 +555,7 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
         raise ValueError(f"order must be 0..5, got {order}")
     own_raster = raster is None
     if own_raster:
-        raster = rasterize_uv(mesh, grid, margin=margin, workers=workers)
+        raster = _cached_raster(mesh, grid, margin, workers)
     elif raster.grid != grid:
         raise ValueError(f"raster was made for grid {raster.grid}, not {grid}")
     if raster.n_flipped:
@@ -642,6 +642,31 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
         order=order,
         params=params,
     )
+
+
+_RASTER_CACHE: dict = {}
+_RASTER_CACHE_SIZE = 2
+
+
+def _cached_raster(mesh: Mesh, grid: int, margin: float, workers) -> UVRaster:
+    """:func:`rasterize_uv`, remembered for the last few UV maps: the frames of a movie share
+    the keyframe's UV map, so all but the first projection skip the rasterization. The key is a
+    hash of the UV coordinates and UV faces (the raster depends on nothing else)."""
+    import hashlib
+
+    if mesh.uv is None:
+        return rasterize_uv(mesh, grid, margin=margin, workers=workers)  # raises
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.ascontiguousarray(mesh.uv).tobytes())
+    h.update(np.ascontiguousarray(mesh.uv_faces).tobytes())
+    key = (h.hexdigest(), len(mesh.uv), mesh.n_faces, int(grid), float(margin))
+    hit = _RASTER_CACHE.pop(key, None)
+    if hit is None:
+        hit = rasterize_uv(mesh, grid, margin=margin, workers=workers)
+    _RASTER_CACHE[key] = hit  # most recent last
+    while len(_RASTER_CACHE) > _RASTER_CACHE_SIZE:
+        _RASTER_CACHE.pop(next(iter(_RASTER_CACHE)))
+    return hit
 
 
 def _blend(values: np.ndarray, corners: np.ndarray, bary: np.ndarray) -> np.ndarray:
