@@ -168,6 +168,20 @@ def test_raster_cache_follows_the_uv_map():
     assert c.mask.sum() == 17 * 17 and a.mask.sum() == 33 * 33
 
 
+def test_threads_do_not_change_the_result():
+    mesh = grid_mesh(n=31)
+    vol, _, _ = linear_volume()
+    r1 = rasterize_uv(mesh, 300, workers=1)
+    r2 = rasterize_uv(mesh, 300, workers=3)
+    np.testing.assert_array_equal(r1.pixels, r2.pixels)
+    np.testing.assert_array_equal(r1.bary, r2.bary)
+    a = project(mesh, vol, offsets=(0.0, 1.0), grid=300, raster=r1, workers=1)
+    b = project(mesh, vol, offsets=(0.0, 1.0), grid=300, raster=r1, workers=3)
+    assert len(r1.pixels) > 2 * 32768  # several chunks
+    np.testing.assert_array_equal(a.data, b.data)
+    np.testing.assert_array_equal(a.normals, b.normals)
+
+
 def test_plain_array_needs_resolution():
     mesh = grid_mesh()
     with pytest.raises(ValueError, match="resolution"):
