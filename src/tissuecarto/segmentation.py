@@ -559,10 +559,10 @@ def segment_frame(volume, voxel_size=None, *, init="threshold", method: Method =
     u = monitor.last.astype(bool)
     n_in = int(u.sum())
     if n_in == 0 or n_in == u.size:
+        what = "vanished" if n_in == 0 else "filled the volume"
         raise SegmentationError(
-            f"{vol.name or 'volume'}: the active contour {'vanished' if n_in == 0 else 'filled the volume'}"
-            f" after {monitor.iterations} iterations; check the init, foreground and "
-            f"normalization")
+            f"{vol.name or 'volume'}: the active contour {what} after {monitor.iterations} "
+            f"iterations; check the init, foreground and normalization")
     c1 = float(work[u].mean())
     c0 = float(work[~u].mean())
     if method == "chan_vese" and monitor.prev2 is not None:
