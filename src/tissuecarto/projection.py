@@ -297,8 +297,18 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0,
     bad = (area2 * sign < 0) | degenerate
     n_flipped = len(np.unique(copy_face[bad]))
 
-    def spans_to_pixels(chunk):
-        sf, row, col0, width = chunk
+    chunks = list(_scanline_spans(r0, r1, r2, c0, c1, c2, ~degenerate, n1))
+    sizes = np.array([int(ch[3].sum()) for ch in chunks], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    total = int(starts[-1])
+    pix = np.empty(total, dtype=np.int64)
+    fac = np.empty(total, dtype=np.int64)
+    bar = np.empty((total, 3))
+    sco = np.empty(total)
+
+    def spans_to_pixels(i: int) -> None:
+        sf, row, col0, width = chunks[i]
+        out = slice(int(starts[i]), int(starts[i + 1]))
         # barycentrics are affine in (row, col): l = alpha(face, row) + beta(face) * col
         inv = 1.0 / area2[sf]
         y = row.astype(np.float64)
@@ -306,34 +316,21 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0,
         b0 = (r2[sf] - r1[sf]) * inv
         a1 = (y * (c2[sf] - c0[sf]) + c0[sf] * r2[sf] - c2[sf] * r0[sf]) * inv
         b1 = (r0[sf] - r2[sf]) * inv
-        tot = int(width.sum())
-        local = np.arange(tot, dtype=np.int64) - np.repeat(np.cumsum(width) - width, width)
+        local = np.arange(sizes[i], dtype=np.int64) - np.repeat(np.cumsum(width) - width, width)
         col = np.repeat(col0, width) + local
         cf = col.astype(np.float64)
         l0 = np.repeat(a0, width) + np.repeat(b0, width) * cf
         l1 = np.repeat(a1, width) + np.repeat(b1, width) * cf
         l2 = 1.0 - l0 - l1
-        return (np.repeat(row * grid, width) + col, np.repeat(sf, width),
-                np.column_stack([l0, l1, l2]), np.minimum(np.minimum(l0, l1), l2))
+        np.add(np.repeat(row * grid, width), col, out=pix[out])
+        fac[out] = np.repeat(sf, width)
+        bar[out, 0] = l0
+        bar[out, 1] = l1
+        bar[out, 2] = l2
+        np.minimum(np.minimum(l0, l1), l2, out=sco[out])
 
-    parts = list(_map(spans_to_pixels,
-                      list(_scanline_spans(r0, r1, r2, c0, c1, c2, ~degenerate, n1)), workers))
-    pix_parts = [q[0] for q in parts]
-    face_parts = [q[1] for q in parts]
-    bary_parts = [q[2] for q in parts]
-    score_parts = [q[3] for q in parts]
-    del parts
-
-    if pix_parts:
-        pix = np.concatenate(pix_parts)
-        fac = np.concatenate(face_parts)
-        bar = np.concatenate(bary_parts)
-        sco = np.concatenate(score_parts)
-    else:
-        pix = fac = np.zeros(0, dtype=np.int64)
-        bar = np.zeros((0, 3))
-        sco = np.zeros(0)
-    del pix_parts, face_parts, bary_parts, score_parts
+    for _ in _map(spans_to_pixels, list(range(len(chunks))), workers):
+        pass
 
     counts = np.bincount(pix, minlength=grid * grid)
     owner = np.full(grid * grid, -1, dtype=np.int64)
