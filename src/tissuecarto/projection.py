@@ -4,22 +4,37 @@ Conventions
 -----------
 UV grid (Blender's, and that of existing tissue-cartography outputs): on a grid of ``n`` steps,
 pixel ``(i, j)`` (row i, column j) samples ``uv = (j / (n - 1), 1 - i / (n - 1))``; row 0 is the
-top of the map (v = 1). UV coordinates outside [0, 1] are wrapped modulo 1 per UV vertex.
+top of the map (v = 1). UV coordinates outside [0, 1] wrap modulo 1: a triangle is moved into
+the unit square by an integer shift, and one that straddles a cell border gets a copy on each
+side (the same as per-vertex ``uv % 1`` for triangles inside one cell, without tearing the
+others across the map).
 
 Inside each UV triangle, positions and normals are interpolated linearly (barycentric) from the
-triangle's corners. The UV triangles are rasterized with numpy (per-triangle bounding boxes of
-pixel centres, expanded in chunks), so that the cost is linear in the number of covered pixels.
-A pixel is inside a triangle when all three barycentric coordinates are >= -1e-9; a pixel that
-several triangles claim (a shared edge, overlapping or flipped UV triangles) goes to the one
-whose smallest barycentric coordinate is largest, ties to the lowest face index, so the result
-is deterministic.
+triangle's corners. The triangles are scan-converted with numpy: per triangle and pixel row the
+run of pixel centres between its edges (tolerance 1e-7 pixel), expanded in cache-sized chunks,
+so the cost is linear in the number of covered pixels; no Python loop over pixels or faces. A
+pixel claimed by several triangles (a shared edge, overlapping or flipped UV triangles) goes to
+the one whose smallest barycentric coordinate is largest, ties to the lowest face index, so the
+result is deterministic. ``margin`` (UV units) optionally also fills pixels near the layout with
+the values of their closest layout point.
 
 Normals come from the mesh file's per-corner normals when present (OBJ ``vn``), else from the
 area-weighted vertex normals; they are interpolated the same way and renormalized. Layer k
 samples the volume at ``position + offsets[k] * normal`` (µm); positions map to voxel indices by
 ``(position - origin) / voxel_size`` with mesh coordinate k paired with volume axis k of
-(z, y, x). Sampling uses :func:`scipy.ndimage.map_coordinates` (order 1: trilinear); points
-outside the volume give NaN, as do pixels outside the UV layout.
+(z, y, x). Order 1 (trilinear) uses :func:`sample_trilinear`, which gives the values of
+``scipy.ndimage.map_coordinates(..., order=1, mode="constant", cval=nan)`` faster; other orders
+use ``map_coordinates`` on a spline-filtered copy. Points outside the volume give NaN, as do
+pixels outside the UV layout.
+
+Parity with the reference implementation (blender-tissue-cartography 0.0.5), measured on
+``../shared/data/basics`` at grid 256: with ``margin=0.01`` (the reference keeps pixels whose
+squared UV distance to the layout is <= 1e-4 and gives them their closest point's values) the
+valid masks are identical and positions agree to 1e-14 µm. The reference's normals are not the
+file's corner normals but, per vertex, the uniform average over the adjacent faces of each
+face's mean corner normal; with those as input the normal maps agree to 0.03 degrees, with the
+file's corner normals (our default) to 0.16 degrees median, more near the layout boundary where
+that averaging tilts the reference's boundary-vertex normals.
 """
 
 from __future__ import annotations
@@ -51,7 +66,6 @@ __all__ = [
     "wrap_uv",
 ]
 
-_INSIDE_EPS = 1e-9
 _CHUNK = 1 << 16  # pixels per rasterization chunk (cache-sized vectorized passes)
 _PIXEL_CHUNK = 1 << 15  # pixels per sampling chunk
 
