@@ -209,7 +209,8 @@ def equalize_area(source: Mesh, target: Mesh, positions: np.ndarray, steps: int 
         v = -dt * np.einsum("ij,ijk->ik", bary, gv[corners]) / r[:, None]
         nv = np.linalg.norm(v, axis=1)
         v *= (np.minimum(nv, max_step * h) / np.maximum(nv, 1e-300))[:, None]
-        _, face, x, bary = loc.query(x + v)
+        move = nv > 0.01 * h  # points that (almost) stay need no new closest-point query
+        _, face[move], x[move], bary[move] = loc.query(x[move] + v[move])
     return x
 
 
