@@ -229,3 +229,22 @@ def test_midgut_1_to_20_full_resolution():
     assert fid["wrapped_to_target"]["max"] < 1e-6
     assert fid["target_to_wrapped"]["max"] <= 1.0
     assert fid["target_to_wrapped"]["p95"] <= 0.3
+
+
+def test_equalize_area_evens_out_the_wrap_and_stays_on_the_target():
+    from tissuecarto.geometry import SurfaceLocator, face_areas
+    from tissuecarto.moebius import equalize_area
+
+    src = _egg()
+    truth = Constriction(-10.0, 8.0, 0.5)(src.vertices, 1.0)
+    tgt = _remesh(src.with_vertices(truth), 2.5)
+    w, _ = wrap_via_sphere(src, tgt, equalize=False, measure=False)
+    x = equalize_area(src, tgt, w.vertices)
+
+    def spread(v):
+        r = np.log(face_areas(v, src.faces) / src.face_areas)
+        return np.std(r - np.mean(r))
+
+    assert spread(x) < 0.8 * spread(w.vertices)
+    assert np.max(SurfaceLocator(tgt.vertices, tgt.faces).distance(x)) < 1e-6
+    assert not np.shares_memory(x, w.vertices)
