@@ -178,8 +178,9 @@ def bench_reference(python: str, img, vs, truth, our_iterations: int, edge: floa
             d, _, cp, _ = SurfaceLocator(truth.vertices, truth.faces).query(v)
             ev = np.linalg.norm((v - cp) / np.asarray(vs), axis=1)
             print(f"  {n:3d} iterations: segment {seg_t:6.2f} s, marching cubes {mesh_t:6.2f} s, "
-                  f"total {seg_t + mesh_t:6.2f} s (cpu {cpu_t:5.2f} s), p95 {np.percentile(ev, 95):.3f} vox "
-                  f"({np.percentile(d, 95):.3f} µm), {nv} vertices")
+                  f"total {seg_t + mesh_t:6.2f} s (cpu {cpu_t:5.2f} s), "
+                  f"p95 {np.percentile(ev, 95):.3f} vox ({np.percentile(d, 95):.3f} µm), "
+                  f"{nv} vertices")
 
 
 def bench_movies(n_frames: int) -> None:

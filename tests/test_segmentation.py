@@ -379,3 +379,24 @@ def test_voxelized_midgut_remeshes_to_a_closed_sphere_near_the_original():
     assert mesh.is_closed() and mesh.is_manifold() and mesh.genus() == 0
     assert np.percentile(_voxel_error(mesh, truth, vs), 95) < 1.0
     assert np.percentile(_voxel_error(truth, mesh, vs), 95) < 1.0
+
+
+def test_cli_segment_one_hdf5_movie_with_a_time_axis(tmp_path, solid_movie):
+    h5py = pytest.importorskip("h5py")
+    movie, vols = solid_movie
+    vz, vy, vx = movie.voxel_size
+    prob = np.stack([np.clip(ndi.gaussian_filter(v, 0.7), 0, 1) for v in vols[:2]])
+    path = tmp_path / "movie.h5"
+    with h5py.File(path, "w") as f:
+        ds = f.create_dataset("exported_data", data=prob[..., None].astype(np.float32))
+        ds.attrs["axistags"] = json.dumps({"axes": [{"key": k} for k in "tzyxc"]})
+    out = tmp_path / "meshes"
+    code = main(["segment", str(path), "--resolution", str(vz), str(vy), str(vx),
+                 "--probability", "--out", str(out), "--quiet"])
+    assert code == 0
+    report = json.loads((out / "segmentation.json").read_text())
+    assert [f["time_index"] for f in report["frames"]] == [0, 1]
+    for t in range(2):
+        mesh = read_mesh(out / f"mesh_{t:04d}.obj")
+        err = _voxel_error(mesh, movie.reference_mesh(t), movie.voxel_size)
+        assert np.percentile(err, 95) < 1.0

@@ -53,6 +53,7 @@ __all__ = [
     "TopologyWarning",
     "iter_segment_movie",
     "mesh_from_segmentation",
+    "movie_frames",
     "movie_limits",
     "normalize_movie",
     "segment_frame",
@@ -79,7 +80,10 @@ class TopologyWarning(UserWarning):
 
 def _as_volume(item, voxel_size=None, axes: str | None = None, dataset: str | None = None,
                time: int | None = None) -> Volume:
-    """A :class:`Volume` from a Volume, a (z, y, x) / (c, z, y, x) array, or a file path."""
+    """A :class:`Volume` from a Volume, a (z, y, x) / (c, z, y, x) array, a file path, or a
+    (path, time index) pair."""
+    if isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], (str, os.PathLike)):
+        item, time = item
     if isinstance(item, Volume):
         return item if voxel_size is None else item.replace(voxel_size=voxel_size)
     if isinstance(item, (str, os.PathLike)):
@@ -90,6 +94,36 @@ def _as_volume(item, voxel_size=None, axes: str | None = None, dataset: str | No
     if voxel_size is None:
         raise ConfigError("voxel_size (z, y, x in µm) is required when a volume is a plain array")
     return Volume(data=arr, voxel_size=voxel_size)
+
+
+def movie_frames(paths: Sequence[str | os.PathLike], axes: str | None = None,
+                 dataset: str | None = None, voxel_size=None) -> list:
+    """The frames of a movie stored as files: one per file, or one per time point of a file
+    with a ``T`` axis (e.g. an ilastik export of a whole movie).
+
+    Parameters
+    ----------
+    paths : sequence of path
+        Volume files in time order.
+    axes, dataset, voxel_size
+        As for :func:`~tissuecarto.io.volumes.read_volume`.
+
+    Returns
+    -------
+    list of path or (path, int)
+        Items for :func:`segment_movie`: a path, or (path, time index) for files with a time
+        axis longer than one.
+    """
+    out: list = []
+    for p in paths:
+        vol = read_volume(p, axes=axes, voxel_size=voxel_size, dataset=dataset, time=0)
+        ax = vol.metadata.get("axes", "")
+        n = int(vol.metadata["shape"][ax.index("T")]) if "T" in ax else 1
+        if n > 1:
+            out.extend((Path(p), t) for t in range(n))
+        else:
+            out.append(Path(p))
+    return out
 
 
 def _channel(volume: Volume, channel: int) -> np.ndarray:
@@ -606,8 +640,9 @@ def iter_segment_movie(volumes: Iterable, voxel_size=None, *, init="threshold",
 
     Parameters
     ----------
-    volumes : sequence of Volume, array or path
-        The frames in time order (paths are read one at a time).
+    volumes : sequence of Volume, array, path or (path, time index)
+        The frames in time order (paths are read one at a time; see :func:`movie_frames` for
+        files holding several time points).
     voxel_size : (3,) float, optional
         Voxel size in µm; required for arrays.
     init : see :func:`segment_frame`

@@ -18,7 +18,8 @@ def register(subparsers) -> None:
                     "DIR/mesh_{t:04d}.obj (t = position in IMAGES) and DIR/segmentation.json, "
                     "ready for a movie TOML with mesh = \"DIR/mesh_{t:04d}.obj\".")
     p.add_argument("images", nargs="+", metavar="IMAGES",
-                   help="volumes in time order (TIFF, HDF5 incl. ilastik probabilities, Zarr)")
+                   help="volumes in time order (TIFF, HDF5 incl. ilastik probabilities, Zarr), "
+                        "or one file with a time axis")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--resolution", type=float, nargs=3, metavar=("Z", "Y", "X"), default=None,
                    help="voxel size in µm (default: from the files' metadata)")
@@ -56,7 +57,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..errors import ConfigError
     from ..io import write_mesh
     from ..io.atomic import atomic_write_text
-    from ..segmentation import iter_segment_movie, mesh_from_segmentation
+    from ..segmentation import iter_segment_movie, mesh_from_segmentation, movie_frames
 
     if args.max_iter < 1:
         raise ConfigError(f"--max-iter must be >= 1, got {args.max_iter}")
@@ -75,23 +76,28 @@ def _run(args: argparse.Namespace) -> int:
     for p in paths:
         if not p.exists():
             raise FileNotFoundError(2, "no such file", str(p))
+    # one file may hold the whole movie (a T axis, e.g. an ilastik export)
+    items = movie_frames(paths, args.axes, args.dataset, args.resolution) if len(paths) == 1 \
+        else list(paths)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     normalize = None if (args.normalize == "none" or args.probability) else args.normalize
     frames = iter_segment_movie(
-        paths, args.resolution, init=args.init, seed_from_previous=not args.no_seed,
+        items, args.resolution, init=args.init, seed_from_previous=not args.no_seed,
         normalize=normalize, axes=args.axes, dataset=args.dataset, progress=not args.quiet,
         method=args.method, target=args.target, foreground=args.foreground,
         channel=args.channel, probability=args.probability, max_iter=args.max_iter,
         smoothing=args.smoothing, max_voxels=args.max_voxels)
     report = []
     t0 = time.perf_counter()
-    for t, (path, seg) in enumerate(zip(paths, frames)):
+    for t, (item, seg) in enumerate(zip(items, frames)):
+        path, time_index = item if isinstance(item, tuple) else (item, None)
+        name = path.stem if time_index is None else f"{path.stem}_t{time_index:04d}"
         mesh = mesh_from_segmentation(seg, edge_length=args.edge_length, genus=args.genus,
-                                      remesh=not args.no_remesh, name=path.stem)
+                                      remesh=not args.no_remesh, name=name)
         target = out / args.pattern.format(t=t)
         write_mesh(mesh, target)
-        report.append({"t": t, "image": str(path), "mesh": str(target),
+        report.append({"t": t, "image": str(path), "time_index": time_index, "mesh": str(target),
                        "iterations": seg.iterations, "converged": seg.converged,
                        "working_factors": list(seg.factors), "vertices": mesh.n_vertices,
                        "faces": mesh.n_faces, "genus": mesh.genus()})
