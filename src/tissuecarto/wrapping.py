@@ -590,6 +590,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         queried = np.arange(n)
     pts = np.arange(len(tv))  # target vertices whose coverage is (re)measured this round
     prev_face = np.zeros(len(tv), dtype=np.int64)
+    prev_near = np.zeros(len(tv), dtype=np.int64)
     from .geometry import face_normals
 
     c_all = np.zeros((n, 3))
@@ -616,11 +617,13 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
 
             if vn is None:
                 vn = _vertex_normals(x, faces)
-            _, near = cKDTree(x).query(tv)
-            off = np.einsum("ij,ij->i", tv - x[near], vn[near])
+            tp = tv[pts]
+            _, near = cKDTree(x).query(tp)
+            prev_near[pts] = near
+            off = np.einsum("ij,ij->i", tp - x[near], vn[near])
             ok = np.abs(off) > coverage_threshold
             if min_cos > -1.0:
-                ok &= np.einsum("ij,ij->i", vn[near], tn) > min_cos
+                ok &= np.einsum("ij,ij->i", vn[near], tn[pts]) > min_cos
             dist = np.abs(off)
             rnd.update(t2w_max=float(dist.max()), t2w_mean=float(dist.mean()))
             if rnd["w2t_max"] <= tol_w2t and rnd["t2w_max"] <= tol_t2w:
@@ -695,8 +698,14 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         x[act] = _spd_solve(a_aa, rhs_a) if y is None else y
         info["rounds"].append(rnd)
         queried = act
-        touched = _mask(act, n)[faces].any(axis=1)
-        pts = np.flatnonzero(touched[prev_face])
+        if coverage_mode == "vertex":
+            # target vertices whose nearest fitted vertex moved
+            pts = np.flatnonzero(_mask(act, n)[prev_near])
+        else:
+            touched = _mask(act, n)[faces].any(axis=1)
+            pts = np.flatnonzero(touched[prev_face])
+        if len(pts) == 0:
+            pts = np.arange(len(tv))
     out = source.with_vertices(x)
     info["flipped_faces"] = None
     if project:
