@@ -615,6 +615,31 @@ def test_napari_opens_and_saves_through_the_plugin(viewer, tmp_path, keyframe, r
     assert w2._source.choices == ("key", "wrapped") and "volume" in w2._image.choices
 
 
+def test_view_command_opens_a_run_in_napari(request, run_folder, monkeypatch):
+    reason = _gui_skip_reason()
+    if reason:
+        pytest.skip(reason)
+    qtbot = request.getfixturevalue("qtbot")
+    import napari
+    from napari._qt.qthreading import wait_for_workers_to_quit
+
+    from tissuecarto.cli import main
+
+    monkeypatch.setattr(napari, "run", lambda *a, **k: None)  # do not block in the event loop
+    assert main(["view", str(run_folder["path"]), "--field", "uv v", "--no-volumes"]) == 0
+    viewer = napari.current_viewer()
+    try:
+        qtbot.waitUntil(lambda: len(viewer.layers) == 3, timeout=60_000)
+        assert [ly.name for ly in viewer.layers] == ["wrapped", "projection c0",
+                                                     "projection c1"]
+        surf = viewer.layers["wrapped"]
+        assert surf.metadata["tissuecarto"]["field"] == "uv v" and surf.texture is None
+    finally:
+        wait_for_workers_to_quit(10_000)
+        viewer.close()
+    assert main(["view", str(run_folder["path"] / "missing.obj")]) == 2
+
+
 def test_manifest_is_valid_and_discovered():
     pytest.importorskip("npe2")
     pytest.importorskip("magicgui")
