@@ -170,3 +170,36 @@ def test_propagate_dispatches_shrinkwrap_both_directions():
         np.testing.assert_array_equal(m.uv[: len(key.uv)], key.uv)
         if i != 1:
             assert rep["method"] == "shrinkwrap" and rep["flipped_faces"] == 0
+
+
+def test_wrap_command_writes_wrapped_meshes_with_the_uv_map(tmp_path, capsys):
+    from tissuecarto import read_mesh, write_mesh
+    from tissuecarto.cli import build_parser, main
+    from tissuecarto.datasets import midgut_mesh
+    from tissuecarto.propagation import METHODS
+    from tissuecarto.uv import cylindrical_uv
+
+    key = cylindrical_uv(midgut_mesh(2))
+    paths = []
+    for i in (1, 2):
+        p = tmp_path / f"frame_{i}.obj"
+        write_mesh(midgut_mesh(i), p)
+        paths.append(str(p))
+    write_mesh(key, tmp_path / "key.obj")
+    out = tmp_path / "out"
+    code = main(["wrap", str(tmp_path / "key.obj"), *paths, "--method", "shrinkwrap",
+                 "--direction", "backward", "--out", str(out), "--json",
+                 str(tmp_path / "r.json")])
+    assert code == 0
+    table = capsys.readouterr().out
+    assert "t2w max" in table and "frame_1" in table
+    w = read_mesh(out / "frame_1_wrapped.obj")
+    np.testing.assert_allclose(w.uv[: len(key.uv)], key.uv, atol=1e-6)  # OBJ text precision
+    assert fidelity(w, midgut_mesh(1)).target_to_wrapped.max <= 1.0
+    # --method accepts every registered propagation method
+    choices = next(a for a in build_parser()._subparsers._group_actions[0].choices["wrap"]
+                   ._actions if a.dest == "method").choices
+    assert set(choices) == set(METHODS)
+    # a keyframe without UV map is a user error (exit 2, one line)
+    assert main(["wrap", paths[0], paths[1], "--out", str(out), "-q"]) == 2
+    assert "no UV map" in capsys.readouterr().err
