@@ -84,6 +84,22 @@ def test_project_cli(demo_dir, tmp_path, capsys):
     assert side["extra"]["command"] == "project"
 
 
+def test_project_cli_normalize(demo_dir, tmp_path, capsys):
+    _, paths, _ = demo_dir
+    img = _volume_file(tmp_path)
+    rc = main(["project", str(paths["mesh"]), str(img), "--grid", "32", "--normalize", "0.05",
+               "0.95", "--out", str(tmp_path / "n"), "--prefix", "f1", "-q", "--workers", "1"])
+    assert rc == 0 and capsys.readouterr().out == ""
+    stack = tifffile.imread(tmp_path / "n" / "f1_projection.tif")
+    assert np.nanmin(stack) >= 0.0 and np.nanmax(stack) <= 1.0
+    side = json.loads((tmp_path / "n" / "f1_projection.json").read_text())
+    lo, hi = side["extra"]["normalize_limits"][0]
+    vol = tifffile.imread(img)
+    np.testing.assert_allclose([lo, hi], np.quantile(vol, [0.05, 0.95]), rtol=1e-5)
+    assert main(["project", str(paths["mesh"]), str(img), "--normalize", "0.9", "0.1"]) == 2
+    assert "--normalize" in capsys.readouterr().err
+
+
 def test_project_cli_user_errors(demo_dir, tmp_path, capsys):
     _, paths, _ = demo_dir
     plain = tmp_path / "plain.tif"

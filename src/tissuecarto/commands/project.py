@@ -33,6 +33,11 @@ def register(subparsers) -> None:
     p.add_argument("--axes", help="axis order of the image file, e.g. TZCYX")
     p.add_argument("--time", type=int, help="time index when the file holds several")
     p.add_argument("--dataset", help="HDF5 dataset / Zarr array inside the file")
+    p.add_argument("--normalize", type=float, nargs=2, metavar=("QLOW", "QHIGH"),
+                   help="rescale each channel so these intensity quantiles map to 0 and 1, "
+                        "e.g. 0.01 0.99 (default: raw intensities)")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="threads (default: the number of CPUs, at most 4)")
     p.add_argument("--out", metavar="DIR", default=".", help="output folder (default: .)")
     p.add_argument("--prefix", help="output file prefix (default: the mesh file's stem)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
@@ -46,7 +51,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..errors import ConfigError
     from ..io import read_mesh
     from ..io.outputs import write_projection
-    from ..io.volumes import read_volume
+    from ..io.volumes import normalize_quantiles, read_volume
     from ..projection import FlippedUVWarning, project
 
     if args.grid < 2:
@@ -57,12 +62,20 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--resolution must be positive, got {args.resolution}")
     if args.margin < 0:
         raise ConfigError(f"--margin must be >= 0, got {args.margin}")
+    if args.normalize is not None and not 0 <= args.normalize[0] < args.normalize[1] <= 1:
+        raise ConfigError(f"--normalize needs two increasing quantiles in [0, 1], got "
+                          f"{args.normalize}")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     t0 = time.perf_counter()
     mesh = read_mesh(args.mesh)
     if mesh.uv is None:
         raise ConfigError(f"{args.mesh}: the mesh has no UV map (vt lines); give it one first")
     volume = read_volume(args.image, axes=args.axes, voxel_size=args.resolution,
                          dataset=args.dataset, time=args.time)
+    limits = None
+    if args.normalize is not None:
+        volume, limits = normalize_quantiles(volume, tuple(args.normalize))
     n_steps = volume.n_channels * len(args.offsets)
     with tqdm(total=n_steps, desc="project", unit="layer", disable=args.quiet,
               file=sys.stderr, leave=False) as bar, warnings.catch_warnings(record=True) as caught:
@@ -74,8 +87,11 @@ def _run(args: argparse.Namespace) -> int:
         if not issubclass(w.category, FlippedUVWarning):
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     prefix = Path(args.out) / (args.prefix or Path(args.mesh).stem)
-    paths = write_projection(proj, prefix, extra={"command": "project", "mesh": args.mesh,
-                                                   "image": args.image})
+    extra = {"command": "project", "mesh": args.mesh, "image": args.image}
+    if limits is not None:
+        extra["normalize_quantiles"] = list(args.normalize)
+        extra["normalize_limits"] = limits.tolist()
+    paths = write_projection(proj, prefix, extra=extra)
     if not args.quiet:
         covered = int(proj.mask.sum())
         flip = f", {n_flip} flipped UV triangles" if n_flip else ""
