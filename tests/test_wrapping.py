@@ -155,6 +155,24 @@ def test_shrinkwrap_step_on_the_decimated_midgut():
         src = w
 
 
+def test_shrinkwrap_step_with_rigid_registration_first():
+    from tissuecarto.datasets import midgut_mesh
+    from tissuecarto.uv import cylindrical_uv
+
+    key = cylindrical_uv(midgut_mesh(1))
+    target = midgut_mesh(2)
+    # move the source away rigidly: registration brings it back before the fit
+    rot = np.eye(4)
+    c, s = np.cos(0.05), np.sin(0.05)
+    rot[:2, :2] = [[c, -s], [s, c]]
+    rot[:3, 3] = [3.0, -2.0, 1.0]
+    w, info = shrinkwrap_step(key.transform(rot), target, keyframe=key, register=True)
+    fid = fidelity(w, target)
+    assert fid.wrapped_to_target.max < 1e-6 and fid.target_to_wrapped.max <= 1.0
+    assert info["flipped_faces"] == 0 and info["min_angle_deg"] > 0
+    np.testing.assert_array_equal(w.uv[: len(key.uv)], key.uv)
+
+
 def test_propagate_dispatches_shrinkwrap_both_directions():
     from tissuecarto.datasets import midgut_mesh
     from tissuecarto.propagation import propagate

@@ -719,7 +719,8 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
 
 def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
                     max_edge: float | None = None, refine_rounds: int = 2,
-                    cover_threshold: float | None = 0.3, cover_rounds: int = 1, **options
+                    cover_threshold: float | None = 0.3, cover_rounds: int = 1,
+                    register: bool = False, **options
                     ) -> tuple[Mesh, dict]:
     """Propagation step of method ``"shrinkwrap"``: fit ``source`` (the previous frame's wrap)
     onto ``target``.
@@ -748,6 +749,9 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         See :func:`cover`; ``None`` skips the insertion.
     cover_rounds : int
         Rounds of :func:`cover`.
+    register : bool
+        Rigidly register ``source`` onto ``target`` first (point-to-plane ICP from the identity,
+        :func:`tissuecarto.registration.register`); consecutive frames of a movie rarely need it.
     **options
         Passed to :func:`fit_surface` (``iterations``, ``stiffness``, ``coverage``, ...).
 
@@ -755,7 +759,8 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     -------
     (Mesh, dict)
         The wrapped mesh and a report: fitting rounds, ``refined_vertices`` (vertices added),
-        ``inserted_vertices``, ``flipped_faces`` (left after untangling; 0 normally; tested
+        ``inserted_vertices``, ``min_angle_deg`` (smallest triangle angle), ``flipped_faces``
+        (left after untangling; 0 normally; tested
         exactly on the faces that turned by more than 45 degrees from the source's normals
         or are new, which is where flips can arise).
     """
@@ -768,6 +773,12 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         ref = keyframe if keyframe is not None else source
         side = ref.vertices[np.roll(ref.faces, -1, axis=1)] - ref.vertices[ref.faces]
         max_edge = 2.0 * float(np.linalg.norm(side, axis=-1).mean())
+    if register:
+        from .registration import register as rigid_register
+
+        transform, _ = rigid_register(source, target, scale=False, prealign=False,
+                                      residual=None)
+        source = source.transform(transform)
     fit, info = fit_surface(source, target, locator=loc, return_info=True, project=False,
                             **options)
     refined = subdivide_adaptive(fit, max_edge) if np.isfinite(max_edge) else fit
@@ -810,4 +821,7 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
         fit, left = untangle(fit, target, loc, flipped=flips)
     info["flipped_faces"] = left
+    from .metrics import triangle_min_angles
+
+    info["min_angle_deg"] = float(triangle_min_angles(fit).min())
     return fit, info
