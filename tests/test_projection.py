@@ -137,6 +137,7 @@ def test_sample_trilinear_matches_map_coordinates():
     vol = (rng.random((6, 7, 9)) * 100).astype(np.uint16)
     coords = rng.uniform(-1.0, 9.0, (3, 20000))
     coords[:, :3] = [[0, 5, 2.5], [0, 6, 3], [0, 8, 8]]  # corners / far faces included
+    coords[1, 3] = np.nan  # NaN coordinates give NaN, not an error
     got = sample_trilinear(vol, coords)
     ref = ndimage.map_coordinates(vol.astype(np.float32), coords, order=1, mode="constant",
                                   cval=np.nan, prefilter=False)

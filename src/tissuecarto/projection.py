@@ -715,13 +715,17 @@ def sample_trilinear(volume: np.ndarray, coords: np.ndarray) -> np.ndarray:
     z, y, x = coords
     with np.errstate(invalid="ignore"):
         ok = (z >= 0) & (z <= nz - 1) & (y >= 0) & (y <= ny - 1) & (x >= 0) & (x <= nx - 1)
+    all_ok = bool(ok.all())
+    if not all_ok:  # NaN coordinates would give garbage indices: park them at 0
+        z, y, x = (np.where(ok, q, 0) for q in (z, y, x))
     # integer corner (clamped so that the +1 neighbour exists) and fractions, per axis
     lo = []
     frac = []
     for q, n in ((z, nz), (y, ny), (x, nx)):
-        qi = np.clip(q, 0, n - 2).astype(np.int64)  # NaN-free: outside points are masked
-        lo.append(qi)
-        frac.append((q - qi).astype(np.float32))
+        qf = np.floor(np.clip(q, 0, n - 2))  # outside points are masked below
+        lo.append(qf.astype(np.int64))
+        fr = q - qf
+        frac.append(fr if fr.dtype == np.float32 else fr.astype(np.float32))
     base = lo[0]
     base *= ny
     base += lo[1]
@@ -750,7 +754,8 @@ def sample_trilinear(volume: np.ndarray, coords: np.ndarray) -> np.ndarray:
     c10 -= c00
     c10 *= fz
     c00 += c10
-    c00[~ok] = np.nan
+    if not all_ok:
+        c00[~ok] = np.nan
     return c00
 
 
