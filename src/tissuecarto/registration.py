@@ -268,7 +268,8 @@ def align_by_inertia(source_pts: np.ndarray, target_pts: np.ndarray, scale: bool
                      source_weights: np.ndarray | None = None,
                      target_weights: np.ndarray | None = None, n_samples: int = 1000,
                      seed: int = 0, degenerate_tol: float = 1e-2, order_tol: float = 0.1,
-                     n_grid: int = 240, return_info: bool = False, _trees=None):
+                     n_grid: int = 240, return_info: bool = False, _trees=None,
+                     ) -> np.ndarray | tuple[np.ndarray, dict]:
     """Align centroids and principal axes of inertia of two point sets.
 
     Parameters
