@@ -594,6 +594,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
     from .geometry import face_normals
 
     c_all = np.zeros((n, 3))
+    fresh = np.zeros(n, dtype=bool)  # c_all[i] is the closest point of the current x[i]
     w_all = np.zeros(n)
     for it in range(int(iterations)):
         lam = float(stiff[min(it, len(stiff) - 1)])
@@ -604,6 +605,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
             cos = np.einsum("ij,ij->i", vn[queried], target.face_normals[fface])
             wf[(cos <= min_cos) & (d_fwd > 1e-9)] = 0.0
         c_all[queried] = c
+        fresh[queried] = True
         w_all[queried] = wf
         rnd = {"stiffness": lam, "queried": len(queried), "w2t_max": float(d_fwd.max()),
                "w2t_mean": float(d_fwd.mean())}
@@ -668,6 +670,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         if len(extra):  # their correspondences were measured in an earlier round; refresh
             d_e, f_e, c_e, _ = loc.query(x[extra])
             c_all[extra] = c_e
+            fresh[extra] = True
             w_e = np.ones(len(extra))
             if vn is not None:
                 cos = np.einsum("ij,ij->i", vn[extra], target.face_normals[f_e])
@@ -696,6 +699,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         y = _pcg_correction(a_aa, rhs_a, x[act])
         x = x.copy()
         x[act] = _spd_solve(a_aa, rhs_a) if y is None else y
+        fresh[act] = False
         info["rounds"].append(rnd)
         queried = act
         if coverage_mode == "vertex":
@@ -707,6 +711,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         if len(pts) == 0:
             pts = np.arange(len(tv))
     out = source.with_vertices(x)
+    info["closest"], info["closest_fresh"] = c_all, fresh
     info["flipped_faces"] = None
     if project:
         _, _, c, _ = loc.query(x)
@@ -783,6 +788,10 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
                             **options)
     refined = subdivide_adaptive(fit, max_edge) if np.isfinite(max_edge) else fit
     info["refined_vertices"] = refined.n_vertices - fit.n_vertices
+    known_c, known = info.pop("closest"), info.pop("closest_fresh")
+    if refined.n_vertices > fit.n_vertices:
+        known_c = np.vstack([known_c, np.zeros((refined.n_vertices - fit.n_vertices, 3))])
+        known = np.concatenate([known, np.zeros(refined.n_vertices - fit.n_vertices, bool)])
     if refined.n_vertices > fit.n_vertices and refine_rounds > 0:
         opts = dict(options)
         opts["iterations"] = int(refine_rounds)
@@ -793,9 +802,18 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         fit, more = fit_surface(refined, target, locator=loc, return_info=True, project=False,
                                 active=near, **opts)
         info["rounds"] += more["rounds"]
+        c2, f2 = more.pop("closest"), more.pop("closest_fresh")
+        moved = np.any(fit.vertices != refined.vertices, axis=1)
+        known &= ~moved
+        known_c[f2], known[f2] = c2[f2], True
     else:
         fit = refined
-    _, _, c, _ = loc.query(fit.vertices)
+    # project: closest points measured at the current positions are reused
+    c = known_c.copy()
+    stale = np.flatnonzero(~known)
+    if len(stale):
+        c[stale] = loc.query(fit.vertices[stale])[2]
+    info["projected_queries"] = len(stale)
     fit = fit.with_vertices(c)
     # exact flip tests only where a face turned away from the source's normals or is new
     ref_normals = _vertex_normals(source.vertices, source.faces)
