@@ -521,6 +521,15 @@ def test_meshio_plain_mesh_keeps_vertex_count(tmp_path):
     assert r.uv is None
 
 
+def test_unknown_extension_and_empty_stl(tmp_path):
+    with pytest.raises(MeshFormatError, match="unknown mesh file extension"):
+        write_mesh(midgut_mesh(1), tmp_path / "m.xyz")
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "e.stl").write_text("solid x\nendsolid x\n")
+    with pytest.raises(MeshFormatError, match=r"e\.stl: no vertices"):
+        read_mesh(tmp_path / "e.stl")
+
+
 def test_meshio_bad_file_raises_mesh_format_error(tmp_path):
     p = tmp_path / "bad.ply"
     p.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
