@@ -241,10 +241,25 @@ def test_movie_surface_has_a_frame_column_and_rebuilds_the_meshes(keyframe):
     np.testing.assert_allclose(plain[2].uv[plain[2].uv_faces], keyframe.uv[keyframe.uv_faces])
 
 
-def test_movie_surface_rejects_changing_connectivity(keyframe):
-    other = midgut_mesh(2)
-    with pytest.raises(ValueError, match="connectivity"):
-        meshes_to_surface([keyframe, other])
+def test_movie_surface_keeps_frames_whose_connectivity_changed(keyframe):
+    """A wrap may subdivide stretched triangles: such frames keep their own mesh."""
+    other = cylindrical_uv(midgut_mesh(2)).replace(name="other")
+    assert other.n_faces != keyframe.n_faces or not np.array_equal(other.faces, keyframe.faces)
+    (verts, faces, values), kw = meshes_to_surface([keyframe, other, keyframe])
+    sizes = [len(keyframe.uv), len(other.uv), len(keyframe.uv)]
+    assert np.array_equal(np.bincount(verts[:, 0].astype(int)), sizes)
+    assert len(faces) == 2 * keyframe.n_faces + other.n_faces
+    f1 = faces[keyframe.n_faces: keyframe.n_faces + other.n_faces]
+    assert np.all(verts[f1, 0] == 1)  # frame 1's faces use frame 1's vertices only
+    back = layer_to_meshes((verts, faces, values), kw["metadata"])
+    for a, b in zip(back, [keyframe, other, keyframe]):
+        for attr in ("vertices", "faces", "uv", "uv_faces"):
+            np.testing.assert_array_equal(getattr(a, attr), getattr(b, attr))
+    plain = layer_to_meshes((verts, faces, values), None, kw["features"])
+    np.testing.assert_allclose(plain[1].vertices[plain[1].faces], other.vertices[other.faces])
+    np.testing.assert_allclose(plain[1].uv[plain[1].uv_faces], other.uv[other.uv_faces])
+    with pytest.raises(ValueError, match="all meshes"):
+        meshes_to_surface([keyframe, other.without_uv()])
 
 
 def test_vertex_fields_have_their_meaning(keyframe):
@@ -527,6 +542,21 @@ def test_wrap_and_register_steps_equal_the_library_calls(viewer, qtbot_, two_lay
     if method == "rigid":  # the wrap really moved the keyframe onto the later frames
         assert surface_distances(got[2].vertices, targets[2]).max() < 0.5
         assert np.abs(got[2].vertices - keyframe.vertices).max() > 5.0
+    # another method and direction: shrink-wrap backward from the last frame
+    if "shrinkwrap" in METHODS:
+        viewer.dims.set_current_step(0, 2)
+        w.set(step="wrap", method="shrinkwrap", direction="backward")
+        w.run_step()
+        _wait(qtbot_, w)
+        layer = viewer.layers["wrapped (shrinkwrap)"]
+        got = layer_to_meshes(layer.data, layer.metadata)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ref = propagate(keyframe, targets, method="shrinkwrap", direction="backward",
+                            key_index=2, progress=False).meshes
+        for a, b in zip(got, ref):
+            np.testing.assert_allclose(a.vertices, b.vertices, rtol=0, atol=1e-9)
+        assert surface_distances(got[0].vertices, targets[0]).max() < 0.1
     # register the keyframe onto frame 2 of the targets
     from tissuecarto import registration as reg
 

@@ -136,16 +136,39 @@ def _display_mesh(mesh: Mesh) -> Mesh:
     return mesh.cut_along_seams() if mesh.has_uv else mesh
 
 
+def _frame_parts(mesh: Mesh) -> dict:
+    """What a layer needs of one mesh: the UV-vertex -> vertex map and the cut faces."""
+    if mesh.has_uv:
+        vertex_of = np.maximum(mesh.uv_to_vertex(), 0)
+        cut_faces = mesh.uv_faces
+    else:
+        vertex_of = np.arange(mesh.n_vertices)
+        cut_faces = mesh.faces
+    return {"n_vertices": mesh.n_vertices, "faces": mesh.faces, "vertex_of": vertex_of,
+            "uv": mesh.uv, "uv_faces": mesh.uv_faces, "cut_faces": cut_faces}
+
+
+def _same_connectivity(a: Mesh, b: Mesh) -> bool:
+    if a.faces.shape != b.faces.shape or not np.array_equal(a.faces, b.faces):
+        return False
+    if a.has_uv:
+        return (a.uv.shape == b.uv.shape and np.array_equal(a.uv_faces, b.uv_faces)
+                and np.array_equal(a.uv, b.uv))
+    return True
+
+
 def meshes_to_surface(meshes: Sequence[Mesh], values: Sequence[np.ndarray] | None = None,
                       frames: Sequence[int] | None = None) -> tuple[tuple, dict]:
-    """Surface layer data for one mesh or a movie of meshes with the same connectivity.
+    """Surface layer data for one mesh or a movie of meshes.
 
     Parameters
     ----------
     meshes : sequence of Mesh
-        One mesh (a still surface: vertices (k, 3)) or one per frame (vertices (T*k, 4) with
-        the frame index in column 0). All must share faces and UV map.
-    values : sequence of (n,) arrays, optional
+        One mesh (a still surface: vertices (k, 3)) or one per frame (vertices (sum k_t, 4)
+        with the frame index in column 0, frames in order). Frames normally share the
+        keyframe's connectivity and UV map; frames that differ (a wrap that subdivided
+        stretched triangles) are kept as they are.
+    values : sequence of (n_t,) arrays, optional
         Per-vertex values of each mesh (on its own vertices, not the cut ones).
     frames : sequence of int, optional
         The time index of each mesh (stored in the metadata; layer frames are 0..T-1).
@@ -157,52 +180,46 @@ def meshes_to_surface(meshes: Sequence[Mesh], values: Sequence[np.ndarray] | Non
     kwargs : dict
         ``features`` (u, v when there is a UV map), ``texcoords`` and ``metadata`` (the
         original faces, UV map and vertex map, to rebuild the meshes).
+
+    Raises
+    ------
+    ValueError
+        If there is no mesh, or some meshes have a UV map and others not.
     """
     meshes = list(meshes)
     if not meshes:
         raise ValueError("no meshes to show")
     first = meshes[0]
-    for m in meshes[1:]:
-        if m.faces.shape != first.faces.shape or not np.array_equal(m.faces, first.faces):
-            raise ValueError(f"mesh {m.name!r} does not share the connectivity of "
-                             f"{first.name!r}; a movie surface needs the same faces per frame")
+    if any(m.has_uv != first.has_uv for m in meshes):
+        raise ValueError("either all meshes of a movie surface have a UV map or none")
+    shared = all(_same_connectivity(first, m) for m in meshes[1:])
     movie = len(meshes) > 1
-    cut = _display_mesh(first)
-    if first.has_uv:
-        vertex_of = first.uv_to_vertex()
-        vertex_of = np.maximum(vertex_of, 0)
-    else:
-        vertex_of = np.arange(first.n_vertices)
-    k = len(vertex_of)
+    parts = [_frame_parts(first)] * len(meshes) if shared else [_frame_parts(m) for m in meshes]
     if values is None:
         values = [np.ones(m.n_vertices) for m in meshes]
-    vals = [np.asarray(v, dtype=np.float64)[vertex_of] for v in values]
+    vals = [np.asarray(v, dtype=np.float64)[p["vertex_of"]] for v, p in zip(values, parts)]
+    sizes = np.array([len(p["vertex_of"]) for p in parts])
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    pos = [m.vertices[p["vertex_of"]] for m, p in zip(meshes, parts)]
     if movie:
-        T = len(meshes)
-        pos = np.stack([m.vertices[vertex_of] for m in meshes])  # (T, k, 3)
-        t = np.broadcast_to(np.arange(T, dtype=np.float64)[:, None, None], (T, k, 1))
-        verts = np.concatenate([t, pos], axis=2).reshape(T * k, 4)
-        faces = (cut.faces[None, :, :] + (np.arange(T) * k)[:, None, None]).reshape(-1, 3)
-        vv = np.concatenate(vals)
+        t = np.repeat(np.arange(len(meshes), dtype=np.float64), sizes)
+        verts = np.concatenate([t[:, None], np.concatenate(pos)], axis=1)
+        faces = np.concatenate([p["cut_faces"] + o for p, o in zip(parts, offsets)])
     else:
-        T = 1
-        verts = first.vertices[vertex_of]
-        faces = cut.faces.copy()
-        vv = vals[0]
-    meta = {
-        "n_vertices": first.n_vertices,
-        "faces": first.faces,
-        "vertex_of": vertex_of,
-        "uv": first.uv,
-        "uv_faces": first.uv_faces,
-        "frames": list(range(T)) if frames is None else [int(f) for f in frames],
+        verts = pos[0]
+        faces = parts[0]["cut_faces"].copy()
+    vv = np.concatenate(vals)
+    keep = ("n_vertices", "faces", "vertex_of", "uv", "uv_faces")
+    meta = {k: parts[0][k] for k in keep}
+    meta.update({
+        "per_frame": None if shared else [{k: p[k] for k in keep} for p in parts],
+        "frames": list(range(len(meshes))) if frames is None else [int(f) for f in frames],
         "names": [m.name for m in meshes],
         "movie": movie,
-    }
+    })
     kwargs: dict = {"metadata": {_KEY: meta}}
     if first.has_uv:
-        uvk = np.asarray(first.uv, dtype=np.float64)
-        tex = np.tile(uvk, (T, 1)) if movie else uvk.copy()
+        tex = np.concatenate([np.asarray(p["uv"], dtype=np.float64) for p in parts])
         kwargs["texcoords"] = tex.astype(np.float32)
         kwargs["features"] = {"u": tex[:, 0], "v": tex[:, 1]}
     return (verts, faces, vv), kwargs
@@ -213,13 +230,13 @@ def layer_to_meshes(data: tuple, metadata: dict | None = None, features=None,
     """Meshes (one per frame) from Surface layer data made by :func:`meshes_to_surface`.
 
     Layers from elsewhere (no tissuecarto metadata) are read as they are: vertices (n, 3), or
-    (n, 4) with the frame in column 0 and the same number of vertices per frame; features
-    ``u`` and ``v``, when present, become a seamless UV map.
+    (n, 4) with the frame in column 0; features ``u`` and ``v``, when present, become a
+    seamless UV map.
 
     Raises
     ------
     ValueError
-        If the vertices are not (n, 3) or (n, 4), or the frames differ in size.
+        If the vertices are not (n, 3) or (n, 4), or do not match the layer's metadata.
     """
     verts = np.asarray(data[0], dtype=np.float64)
     faces = np.asarray(data[1], dtype=np.int64)
@@ -228,41 +245,42 @@ def layer_to_meshes(data: tuple, metadata: dict | None = None, features=None,
         raise ValueError(f"surface layer {name!r}: vertices must be (n, 3) or (n, 4) with a "
                          f"frame column, got {verts.shape}")
     if verts.shape[1] == 4:
-        frame_ids, inverse, counts = np.unique(verts[:, 0], return_inverse=True,
-                                               return_counts=True)
-        T = len(frame_ids)
-        if np.any(counts != counts[0]):
-            raise ValueError(f"surface layer {name!r}: frames have different vertex counts")
-        k = int(counts[0])
-        order = np.argsort(inverse, kind="stable")
-        per_frame = verts[order, 1:].reshape(T, k, 3)
-        local = np.empty(len(verts), dtype=np.int64)
-        local[order] = np.tile(np.arange(k), T)
-        in_first = np.all(inverse[faces] == 0, axis=1) if len(faces) else np.zeros(0, bool)
-        faces0 = local[faces[in_first]]
+        _, inverse = np.unique(verts[:, 0], return_inverse=True)
+        inverse = inverse.reshape(-1)
     else:
-        per_frame = verts[None]
-        faces0 = faces
-        order = np.arange(len(verts))
-        T = 1
-    out: list[Mesh] = []
+        inverse = np.zeros(len(verts), dtype=np.int64)
+    T = int(inverse.max()) + 1 if len(verts) else 0
+    order = np.argsort(inverse, kind="stable")
+    counts = np.bincount(inverse, minlength=T)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    local = np.empty(len(verts), dtype=np.int64)
+    local[order] = np.arange(len(verts)) - np.repeat(starts, counts)
+    coords = verts[:, 1:] if verts.shape[1] == 4 else verts
+    per_frame_pos = [coords[order[s:s + c]] for s, c in zip(starts, counts)]
     names = (meta or {}).get("names") or []
+    out: list[Mesh] = []
     for i in range(T):
         nm = names[i] if i < len(names) else (f"{name}_{i:04d}" if T > 1 else name)
         if meta is not None:
-            n = int(meta["n_vertices"])
-            v = np.zeros((n, 3))
-            v[np.asarray(meta["vertex_of"])] = per_frame[i]
-            out.append(Mesh(v, np.asarray(meta["faces"]), meta.get("uv"), meta.get("uv_faces"),
+            fm = (meta.get("per_frame") or [meta] * T)[i]
+            vertex_of = np.asarray(fm["vertex_of"])
+            if len(vertex_of) != len(per_frame_pos[i]):
+                raise ValueError(f"surface layer {name!r}: frame {i} has "
+                                 f"{len(per_frame_pos[i])} vertices, its metadata "
+                                 f"{len(vertex_of)}")
+            v = np.zeros((int(fm["n_vertices"]), 3))
+            v[vertex_of] = per_frame_pos[i]
+            out.append(Mesh(v, np.asarray(fm["faces"]), fm.get("uv"), fm.get("uv_faces"),
                             name=nm))
             continue
+        in_frame = np.all(inverse[faces] == i, axis=1) if len(faces) else np.zeros(0, bool)
+        faces_i = local[faces[in_frame]]
         uv = uv_faces = None
         if features is not None and "u" in features and "v" in features:
             u = np.asarray(features["u"], dtype=np.float64)
             vv = np.asarray(features["v"], dtype=np.float64)
             if len(u) == len(verts):
-                k = len(per_frame[i])
-                uv = np.stack([u, vv], axis=1)[order][i * k:(i + 1) * k]
-                uv_faces = faces0
-        out.append(Mesh(per_frame[i], faces0, uv, uv_faces, name=nm))
+                sel = order[starts[i]:starts[i] + counts[i]]
+                uv, uv_faces = np.stack([u[sel], vv[sel]], axis=1), faces_i
+        out.append(Mesh(per_frame_pos[i], faces_i, uv, uv_faces, name=nm))
     return out

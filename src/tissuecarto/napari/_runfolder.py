@@ -74,7 +74,8 @@ class MovieRun:
     times : list of int
         Time index of each frame, in order.
     wrapped : list of Mesh
-        The wrapped mesh of each frame (``meshes/frame_{t:04d}.obj``), keyframe connectivity.
+        The wrapped mesh of each frame (``meshes/frame_{t:04d}.obj``): the keyframe's
+        connectivity and UV map, or a refinement of them where a wrap subdivided triangles.
     keyframe_times : list of int
         Time indices of the keyframes.
     voxel_size : (3,) float
@@ -175,8 +176,7 @@ def read_movie_run(path: str | os.PathLike, projections: bool = True) -> MovieRu
     Raises
     ------
     RunFolderError
-        If ``run.json`` is missing or malformed, a listed frame has no wrapped mesh, or the
-        wrapped meshes do not share one connectivity.
+        If ``run.json`` is missing or malformed, or a listed frame has no wrapped mesh.
     """
     path = Path(path)
     if path.is_file() and path.name == "run.json":
@@ -235,10 +235,6 @@ def read_movie_run(path: str | os.PathLike, projections: bool = True) -> MovieRu
         if not f.exists():
             raise RunFolderError(f"{path}: frame {t} is listed in run.json but {f} is missing")
         wrapped.append(read_mesh(f).replace(name=f"frame_{t:04d}"))
-    for m in wrapped[1:]:
-        if not np.array_equal(m.faces, wrapped[0].faces):
-            raise RunFolderError(f"{path}/meshes: {m.name} does not share the keyframe's "
-                                 "connectivity")
     run = MovieRun(path, cfg, times, wrapped, keys, voxel, image_paths, mesh_paths)
     if projections:
         files = [path / "projections" / f"frame_{t:04d}.tif" for t in times]
