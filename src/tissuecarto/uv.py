@@ -131,7 +131,7 @@ def _frame(mesh: Mesh, axis, center) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 
 # ---------------------------------------------------------------------- maps
-def planar_uv(mesh: Mesh, axis="z", center=None) -> Mesh:
+def planar_uv(mesh: Mesh, axis="z") -> Mesh:
     """Orthographic UV map: project the surface onto the plane perpendicular to ``axis``.
 
     Parameters
@@ -140,16 +140,15 @@ def planar_uv(mesh: Mesh, axis="z", center=None) -> Mesh:
     axis : {'x', 'y', 'z', '-x', ...}, (3,) array or None
         Projection direction (the viewer looks along ``-axis``). ``None``: the principal axis
         of least spread (the normal of a flat-ish surface).
-    center : (3,) array, optional
-        Unused for the shape of the map (it is rescaled); accepted for symmetry.
 
     Returns
     -------
     Mesh
         A new mesh with ``uv`` (n, 2) and ``uv_faces == faces`` (no seams). The layout is
         scaled uniformly (aspect kept) to fit [0, 1]², centered along the shorter side.
-        Seen from ``+axis``, u points along ``e1`` and v along ``axis x e1``, so faces facing
-        ``+axis`` are counter-clockwise in UV.
+        u points along x projected into the plane (y when ``axis`` is x; the long principal
+        axis when ``axis`` is None) and v along ``axis x u``, so faces that are
+        counter-clockwise seen from ``+axis`` are counter-clockwise in UV.
     """
     if axis is None:
         _, axes, _ = principal_axes(mesh)
@@ -157,9 +156,8 @@ def planar_uv(mesh: Mesh, axis="z", center=None) -> Mesh:
         e1 = axes[0]
     else:
         a = _unit_axis(axis)
-        ref = np.eye(3)[int(np.argmin(np.abs(a)))]
-        if abs(a @ np.array([1.0, 0, 0])) < 0.9:
-            ref = np.array([1.0, 0, 0])
+        # u along x projected into the plane (along y when looking along x)
+        ref = np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0])
         e1 = ref - (ref @ a) * a
         e1 /= np.linalg.norm(e1)
     e2 = np.cross(a, e1)
