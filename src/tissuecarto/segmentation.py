@@ -281,6 +281,18 @@ def _downsample_mask(mask: np.ndarray, factors: tuple[int, int, int]) -> np.ndar
     return _block_mean(np.asarray(mask, dtype=np.float32), factors) >= 0.5
 
 
+def _drop_small_components(mask: np.ndarray, fraction: float) -> np.ndarray:
+    """Keep the connected components with at least ``fraction`` of the largest one's voxels."""
+    lab, n = ndi.label(mask)
+    if n <= 1:
+        return mask.astype(bool, copy=True)
+    counts = np.bincount(lab.ravel())
+    counts[0] = 0
+    keep = counts >= fraction * counts.max()
+    keep[0] = False
+    return keep[lab]
+
+
 def _largest_component(mask: np.ndarray) -> np.ndarray:
     lab, n = ndi.label(mask)
     if n <= 1:
@@ -435,9 +447,10 @@ def _initial_mask(init, work: np.ndarray, full_shape, factors, voxel_size, origi
         m = work > threshold
         if not np.any(m):
             raise SegmentationError(f"no voxel above the threshold {threshold:g}")
-        m = _largest_component(m)
         if target == "solid":
-            m = ndi.binary_fill_holes(m)
+            m = ndi.binary_fill_holes(_largest_component(m))
+        else:  # a sheet may be broken into pieces (dim stripes, anisotropic PSF): keep them
+            m = _drop_small_components(m, 0.001)
         return m.astype(np.int8)
     if init == "ellipsoid":
         if target == "sheet":
@@ -482,8 +495,9 @@ def segment_frame(volume, voxel_size=None, *, init="threshold", method: Method =
     voxel_size : (3,) float, optional
         Voxel size in µm (z, y, x); required for arrays, overrides a Volume's.
     init : {'threshold', 'ellipsoid'}, (z, y, x) mask, or Segmentation
-        Initial level set: the largest connected region above ``threshold`` (Otsu's by
-        default, 0.5 for probabilities; holes filled for solids); an ellipsoid (``ellipsoid``
+        Initial level set: the voxels above ``threshold`` (Otsu's by default, 0.5 for
+        probabilities; for solids the largest region, holes filled; for sheets every piece
+        of at least 0.1% of the largest); an ellipsoid (``ellipsoid``
         = (centre (3,), semi-axes (3,)) in µm, default centred with 0.3 of the extent);
         a mask at full or working resolution; or the previous frame's Segmentation.
     method : {'chan_vese', 'geodesic'}
