@@ -41,6 +41,16 @@ def register(subparsers) -> None:
                    help="quantile normalization shared by the movie (default), per frame, none")
     p.add_argument("--max-iter", type=int, default=200, help="most iterations per frame")
     p.add_argument("--smoothing", type=int, default=1, help="smoothing steps per iteration")
+    p.add_argument("--sigma", type=float, default=1.0, metavar="UM",
+                   help="Gaussian pre-smoothing in µm (default 1; 0 for none)")
+    p.add_argument("--lambda1", type=float, default=1.0,
+                   help="Chan-Vese weight of the outside region (default 1)")
+    p.add_argument("--lambda2", type=float, default=1.0,
+                   help="Chan-Vese weight of the inside region (default 1; larger takes in "
+                        "dimmer voxels)")
+    p.add_argument("--closing", type=float, default=None, metavar="UM",
+                   help="closing radius in µm that bridges gaps in a sheet (default: the "
+                        "largest voxel side)")
     p.add_argument("--max-voxels", type=int, default=1_000_000,
                    help="working-grid budget (larger volumes are block-averaged)")
     p.add_argument("--edge-length", type=float, default=None, metavar="UM",
@@ -59,6 +69,10 @@ def _run(args: argparse.Namespace) -> int:
     from ..io.atomic import atomic_write_text
     from ..segmentation import iter_segment_movie, mesh_from_segmentation, movie_frames
 
+    if args.sigma < 0:
+        raise ConfigError(f"--sigma must be >= 0, got {args.sigma}")
+    if args.closing is not None and args.closing < 0:
+        raise ConfigError(f"--closing must be >= 0, got {args.closing}")
     if args.max_iter < 1:
         raise ConfigError(f"--max-iter must be >= 1, got {args.max_iter}")
     if args.edge_length is not None and args.edge_length <= 0:
@@ -87,14 +101,17 @@ def _run(args: argparse.Namespace) -> int:
         normalize=normalize, axes=args.axes, dataset=args.dataset, progress=not args.quiet,
         method=args.method, target=args.target, foreground=args.foreground,
         channel=args.channel, probability=args.probability, max_iter=args.max_iter,
-        smoothing=args.smoothing, max_voxels=args.max_voxels)
+        smoothing=args.smoothing, max_voxels=args.max_voxels, sigma=args.sigma,
+        lambda1=args.lambda1, lambda2=args.lambda2)
     report = []
     t0 = time.perf_counter()
-    for t, (item, seg) in enumerate(zip(items, frames)):
+    for t, seg in enumerate(frames):
+        item = items[t]
         path, time_index = item if isinstance(item, tuple) else (item, None)
         name = path.stem if time_index is None else f"{path.stem}_t{time_index:04d}"
         mesh = mesh_from_segmentation(seg, edge_length=args.edge_length, genus=args.genus,
-                                      remesh=not args.no_remesh, name=name)
+                                      closing=args.closing, remesh=not args.no_remesh,
+                                      name=name)
         target = out / args.pattern.format(t=t)
         write_mesh(mesh, target)
         report.append({"t": t, "image": str(path), "time_index": time_index, "mesh": str(target),
