@@ -19,8 +19,8 @@ from .registration import (RegistrationError, RegistrationWarning, align_by_iner
 from .remesh import (insert_vertices, isotropic_remesh, make_delaunay, split_edges, subdivide,
                      subdivide_adaptive)
 from .segmentation import (Segmentation, SegmentationError, TopologyWarning,
-                           mesh_from_segmentation, movie_limits, normalize_movie, segment_frame,
-                           segment_movie)
+                           mesh_from_segmentation, movie_frames, movie_limits, normalize_movie,
+                           segment_frame, segment_movie)
 from .smoothing import smooth_laplacian, smooth_taubin, smooth_vertex_field
 from .synthetic import SyntheticMovie, correspondence_error, synthetic_movie, uv_drift
 from .uv import (cylindrical_uv, flipped_triangles, make_uv, planar_uv, repair_uv,
@@ -53,6 +53,7 @@ __all__ = [
     "SegmentationError",
     "TopologyWarning",
     "mesh_from_segmentation",
+    "movie_frames",
     "movie_limits",
     "normalize_movie",
     "segment_frame",
