@@ -435,13 +435,14 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
         face = np.zeros(len(tv), dtype=np.int64)
         bary = np.zeros((len(tv), 3))
         vn = _vertex_normals(out.vertices, out.faces)
-        dnear, near = cKDTree(out.vertices).query(tv)
+        tree = cKDTree(out.vertices)
+        dnear, near = tree.query(tv)
         off = np.abs(np.einsum("ij,ij->i", tv - out.vertices[near], vn[near]))
         side = out.vertices[out.faces[:, 1]] - out.vertices[out.faces[:, 0]]
         mean_edge = float(np.linalg.norm(side, axis=1).mean())
         cand = np.flatnonzero((off > 0.25 * threshold) | (dnear > 0.75 * mean_edge))
         if len(cand):
-            _, nn = cKDTree(out.vertices).query(tv[cand], k=min(8, out.n_vertices))
+            _, nn = tree.query(tv[cand], k=min(8, out.n_vertices))
             vm = _mask(np.unique(nn), out.n_vertices)
             sub = np.flatnonzero(vm[out.faces].any(axis=1))
             d_c, f_c, _, b_c = SurfaceLocator(out.vertices, out.faces[sub]).query(tv[cand])
@@ -826,7 +827,8 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         fit, inserted = cover(fit, target, threshold=cover_threshold, max_rounds=cover_rounds,
                               locator=loc, reject_flipped=False)
         flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
-        fit, left = untangle(fit, target, loc, fixed=inserted, flipped=flips)
+        fit, left = untangle(fit, target, loc, fixed=inserted, flipped=flips, max_rounds=3)
+        info["cover_fallback"] = bool(left)
         if left:
             # a fold remains next to an inserted vertex: let those move too, then cover again
             # with only insertions that do not fold
