@@ -25,7 +25,11 @@ Two kinds of target are supported. ``target="solid"``: the foreground is the obj
 ``target="sheet"``: the foreground is a thin bright layer (a membrane or tissue sheet, as in
 the stained surfaces of tissue cartography); the mask is closed to bridge small gaps, filled,
 and the mesh is the *mid-surface* of the layer, half-way between its outer boundary and the
-boundary of the enclosed cavity.
+boundary of the enclosed cavity. A sheet whose signal has gaps wider than twice the closing
+radius (dark stripes, or caps facing the long axis of an elongated point spread function that
+come out much dimmer than the walls) does not enclose a cavity and raises
+:class:`SegmentationError`; segment an "inside" probability map (ilastik) as a solid instead,
+or raise ``sigma`` / ``closing`` / ``lambda2``.
 
 Coordinates follow the package convention: a mesh coordinate column ``k`` pairs with volume
 axis ``k`` of (z, y, x), and ``position = origin + index * voxel_size`` in µm.
