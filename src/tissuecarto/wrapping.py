@@ -5,18 +5,24 @@ The building blocks, from crude to careful:
 - :func:`shrinkwrap` moves every vertex to its closest point on the target surface.
 - :func:`smooth_on_surface` smooths a mesh while keeping it on the target surface (tangential
   Laplacian steps followed by projection), which removes the creases and tangles left by a
-  closest-point projection.
+  closest-point projection; :func:`untangle` does so only around flipped triangles
+  (:func:`flipped_faces`: face normal against the target normal at the closest point).
 - :func:`fit_surface` is a non-rigid fit that also *covers* the target: every round it finds
   closest points both ways (source vertices -> target surface, target vertices -> current fit)
   and solves one sparse least-squares problem with a membrane (graph Laplacian) regularizer on
-  the displacement, so the fit reaches into constrictions and folds of the target; it ends with
-  a projection onto the target and on-surface smoothing.
+  the displacement, so the fit reaches into constrictions and folds of the target. After the
+  first round only the vertices with residuals left (and a few rings around them) move. It
+  ends with a projection onto the target and local untangling.
+- :func:`cover` inserts vertices (UV interpolated) at target points the wrap still misses,
+  e.g. thin slivers of a segmented surface that no smooth fit follows.
 - :func:`shrinkwrap_step` is the propagation step of method ``"shrinkwrap"`` in
   :func:`tissuecarto.propagation.propagate`: fit, subdivide edges that got stretched (the
-  keyframe's UV coordinates unchanged, new ones interpolated), untangle, snap.
+  keyframe's UV coordinates unchanged, new ones interpolated), project, untangle, cover.
 
-Every function returns a new mesh with the source's connectivity (``fit_surface``,
-``shrinkwrap``, ``smooth_on_surface``) and UV map; inputs are never modified.
+``shrinkwrap``, ``smooth_on_surface`` and ``fit_surface`` keep the source's connectivity;
+``cover``, ``untangle`` never change it either except by appending vertices (``cover``), and
+``shrinkwrap_step`` may append vertices and split faces; the UV array of the input is always the
+head of the output's. Inputs are never modified.
 """
 
 from __future__ import annotations
