@@ -36,17 +36,17 @@ warnings.simplefilter("ignore")
 from blender_tissue_cartography import mesh as tcmesh, harmonic as tcharm
 src, tgt, out = sys.argv[1], sys.argv[2], sys.argv[3]
 ms, mt = tcmesh.ObjMesh.read_obj(src), tcmesh.ObjMesh.read_obj(tgt)
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 coords, overlap = tcharm.wrap_coords_via_sphere(ms, mt)
-dt = time.perf_counter() - t0
+dt, dc = time.perf_counter() - t0, time.process_time() - c0
 np.save(out, np.asarray(coords, dtype=np.float64))
-print(json.dumps({"seconds": dt, "overlap": float(overlap)}))
+print(json.dumps({"seconds": dt, "cpu": dc, "overlap": float(overlap)}))
 """
 
 
-def _row(name, sec, overlap, fid, flips):
+def _row(name, sec, cpu, overlap, fid, flips):
     t2w, w2t = fid.target_to_wrapped, fid.wrapped_to_target
-    print(f"  {name:<26} {sec:7.2f} s  overlap {overlap:5.3f}  t->w max {t2w.max:6.2f} "
+    print(f"  {name:<28} {sec:6.2f} s (cpu {cpu:6.2f} s)  overlap {overlap:5.3f}  t->w max {t2w.max:6.2f} "
           f"p95 {t2w.p95:5.3f} mean {t2w.mean:5.3f}  w->t max {w2t.max:6.2g}  flipped {flips}")
 
 
@@ -67,7 +67,7 @@ def run_reference(refvenv: Path, src: Path, tgt: Path, source_mesh, target_mesh)
     wrapped = source_mesh.with_vertices(coords)
     fid = fidelity(wrapped, target_mesh)
     flips = int(np.count_nonzero(flipped_faces(wrapped, target_mesh)))
-    return info["seconds"], info["overlap"], fid, flips
+    return info["seconds"], info["cpu"], info["overlap"], fid, flips
 
 
 def main() -> int:
@@ -90,27 +90,29 @@ def main() -> int:
                    ("+ equalize + fit", {"equalize": True, "fit": True})]
         medians = {}
         for name, kw in configs:
-            times, last = [], None
+            times, cpus, last = [], [], None
             for _ in range(args.repeats):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     w, rep = wrap_via_sphere(s, t, measure=False, **kw)
                     times.append(time.perf_counter() - t0)
+                    cpus.append(time.process_time() - c0)
                 last = (w, rep)
             w, rep = last
             fid = fidelity(w, t)
             flips = int(np.count_nonzero(flipped_faces(w, t)))
-            medians[name] = float(np.median(times))
-            _row(f"tissuecarto {name}", medians[name], rep["overlap"], fid, flips)
+            medians[name] = float(np.median(times)), float(np.median(cpus))
+            _row(f"tissuecarto {name}", *medians[name], rep["overlap"], fid, flips)
         ours_unfitted = medians["+ equalize"]
         ours_fitted = medians["+ equalize + fit"]
         if not args.no_reference:
             ref = run_reference(args.refvenv, src, tgt, s, t)
             if ref is not None:
                 _row("reference (unfitted)", *ref)
-                print(f"  reference / ours time: unfitted {ref[0] / ours_unfitted:.1f}x, "
-                      f"fitted {ref[0] / ours_fitted:.1f}x")
+                print(f"  reference / ours, wall (cpu): unfitted {ref[0] / ours_unfitted[0]:.1f}x "
+                      f"({ref[1] / ours_unfitted[1]:.1f}x), fitted {ref[0] / ours_fitted[0]:.1f}x "
+                      f"({ref[1] / ours_fitted[1]:.1f}x)")
     print(f"load: {os.getloadavg()}")
     return 0
 
