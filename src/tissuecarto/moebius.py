@@ -215,10 +215,17 @@ def equalize_area(source: Mesh, target: Mesh, positions: np.ndarray, steps: int 
 
 
 def _maybe_equalize(source, target, positions, equalize, options):
+    """Equalize (if asked), then untangle any triangle the flow flipped, on the target."""
     if not equalize:
         return positions, None
+    from .wrapping import flipped_faces, untangle
+
     locator = SurfaceLocator(target.vertices, target.faces)
-    return equalize_area(source, target, positions, locator=locator, **(options or {})), locator
+    x = equalize_area(source, target, positions, locator=locator, **(options or {}))
+    moved = source.with_vertices(x)
+    if flipped_faces(moved, target, locator).any():
+        moved, _ = untangle(moved, target, locator=locator)
+    return moved.vertices, locator
 
 
 def wrap_via_sphere(source: Mesh, target: Mesh, *, signal: str = "area", l_max: int = 12,
