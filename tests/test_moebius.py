@@ -219,8 +219,10 @@ def test_moebius_step_reuses_the_keyframe_map():
 
 
 @pytest.mark.skipif(not SHARED.exists(), reason="needs ../shared/data/midgut (full resolution)")
-def test_midgut_1_to_20_full_resolution():
-    a, b = read_mesh(SHARED / "mesh_01.obj"), read_mesh(SHARED / "mesh_20.obj")
+@pytest.mark.parametrize(("first", "second"), [(1, 20), (20, 1)])
+def test_midgut_full_resolution_with_fit(first, second):
+    a = read_mesh(SHARED / f"mesh_{first:02d}.obj")
+    b = read_mesh(SHARED / f"mesh_{second:02d}.obj")
     _, rep = wrap_via_sphere(a, b, fit=True)
     assert rep["overlap"] > 0.9
     assert rep["flipped_faces"] == 0
