@@ -606,6 +606,8 @@ def test_step_bad_input_and_worker_failures_are_reported(viewer, qtbot_, two_lay
     w.set(step="wrap", source="targets", target="keyframe")
     with pytest.raises(ValueError, match="'targets' has no UV map"):
         w.run_step()
+    w._run.native.click()  # the Run button: the error goes to the status line
+    assert "has no UV map" in w._status.value and isinstance(w.last_error, ValueError)
     w.set(offsets="a b")
     with pytest.raises(ValueError, match="offsets must be numbers"):
         w._offsets_values()

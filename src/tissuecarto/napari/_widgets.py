@@ -86,6 +86,18 @@ class _WorkerMixin:
         self.last_error: BaseException | None = None
         self.last_result: Any = None
 
+    def _after_work(self) -> None:
+        """Called on the GUI thread when a worker has finished (hook)."""
+
+    def _safe(self, action: Callable[[], Any]) -> None:
+        """Run a button's action; a bad input or a busy widget goes to the status line (and
+        ``last_error``) instead of escaping into the Qt event loop."""
+        try:
+            action()
+        except (TissuecartoError, ValueError, KeyError, RuntimeError, OSError) as exc:
+            self.last_error = exc
+            self._status.value = f"{type(exc).__name__}: {exc}"
+
     def _start(self, work: Callable, on_done: Callable[[Any], None], total: int = 0,
                label: str = "") -> Any:
         from napari.qt.threading import create_worker
@@ -121,6 +133,7 @@ class _WorkerMixin:
         def finished():
             self._progress.visible = False
             self.busy = False
+            self._after_work()
 
         if hasattr(worker, "yielded"):
             worker.yielded.connect(yielded)
@@ -156,8 +169,22 @@ class MovieRunWidget(Container, _WorkerMixin):
         self.run: MovieRun | None = None
         self.surface_layer = None
         self._targets: list[Mesh | None] | None = None
-        self._open.changed.connect(lambda *_: self.open_run())
-        self._field.changed.connect(lambda *_: self.recolor() if self.run else None)
+        self._pending_recolor = False
+        self._open.changed.connect(lambda *_: self._safe(self.open_run))
+        self._field.changed.connect(self._on_field_changed)
+
+    def _on_field_changed(self, *_) -> None:
+        if self.run is None:
+            return
+        if self.busy:  # apply when the current work is done
+            self._pending_recolor = True
+            return
+        self._safe(self.recolor)
+
+    def _after_work(self) -> None:
+        if self._pending_recolor and self.run is not None:
+            self._pending_recolor = False
+            self._safe(self.recolor)
 
     @property
     def field(self) -> str:
@@ -167,8 +194,11 @@ class MovieRunWidget(Container, _WorkerMixin):
         """Read the run folder in a thread worker and add its layers; returns the worker."""
         if path is not None:
             self._folder.value = Path(path)
+        if self.busy:
+            raise RuntimeError("still busy with the previous work")
         if field is not None:
-            self._field.value = field
+            with self._field.changed.blocked():  # no recolouring of a previous run
+                self._field.value = field
         folder = Path(self._folder.value)
         fld, volumes = self._field.value, self._volumes.value
 
@@ -197,8 +227,8 @@ class MovieRunWidget(Container, _WorkerMixin):
     def recolor(self, field: str | None = None):
         """Colour the run's surface layer by ``field`` (computed in a worker)."""
         if field is not None and field != self._field.value:
-            self._field.value = field  # triggers recolor through the signal
-            return self.worker
+            with self._field.changed.blocked():
+                self._field.value = field
         if self.run is None or self.surface_layer is None:
             raise RuntimeError("open a movie run first")
         run, fld = self.run, self._field.value
@@ -357,7 +387,7 @@ class StepWidget(Container, _WorkerMixin):
                                   self._method, self._direction, self._scale, self._grid,
                                   self._offsets, self._run, self._progress, self._status])
         self._init_worker_state()
-        self._run.changed.connect(lambda *_: self.run_step())
+        self._run.changed.connect(lambda *_: self._safe(self.run_step))
         self._step.changed.connect(self._update_visibility)
         for ev in (viewer.layers.events.inserted, viewer.layers.events.removed,
                    viewer.layers.events.moved):
