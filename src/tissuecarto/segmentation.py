@@ -401,6 +401,25 @@ class _Monitor:
         return max(0, self.calls - 1)
 
 
+def _seeded_update(prev: np.ndarray, work: np.ndarray, means: np.ndarray, wvs: np.ndarray,
+                   margin: float, target: str, lambda1: float, lambda2: float) -> np.ndarray:
+    """The previous frame's mask with the voxels within ``margin`` µm of its boundary (of the
+    whole layer, for sheets) re-decided by the region test with the previous means (c0, c1)
+    in working-image units."""
+    c0, c1 = float(means[0]), float(means[1])
+    inside = lambda1 * (work - c1) ** 2 < lambda2 * (work - c0) ** 2
+    if margin <= 0:
+        return prev
+    st = _ellipsoid_struct(margin, wvs)
+    grown = ndi.binary_dilation(prev, st)
+    if target == "sheet":
+        out = _drop_small_components(grown & inside, 0.001)
+    else:
+        core = ndi.binary_erosion(prev, st, border_value=1)
+        out = ndi.binary_fill_holes(_largest_component(core | (grown & inside)))
+    return out if np.any(out) else prev
+
+
 def _reset_smoothing_phase() -> None:
     """Make scikit-image's morphological snakes reproducible from call to call.
 
@@ -543,9 +562,12 @@ def segment_frame(volume, voxel_size=None, *, init="threshold", method: Method =
         the region test ``lambda1 (I - c1)^2 < lambda2 (I - c0)^2`` in a band of one working
         voxel around the working boundary.
     seed_margin : float, optional
-        Radius in µm by which a mask or Segmentation ``init`` is dilated first, so that a
-        thin sheet that moved by more than its thickness still overlaps its seed. Default: 0
-        for solids, 2.5 working voxels (largest side) for sheets.
+        How far in µm the surface may have moved since a mask or Segmentation ``init``.
+        A Segmentation (Chan-Vese) seed is updated first: within ``seed_margin`` of its
+        boundary, voxels are re-decided by its own region test (its means), so the contour
+        starts close to this frame's surface yet stays on the tracked object. A plain mask is
+        dilated by ``seed_margin`` (sheets only by default). Default 2.5 working voxels
+        (largest side); 0 for plain masks of solids.
 
     Returns
     -------
@@ -587,7 +609,15 @@ def segment_frame(volume, voxel_size=None, *, init="threshold", method: Method =
         thr = 0.5 * sign
     u0 = _initial_mask(init, work, shape, factors, vs, origin, target, thr, ellipsoid,
                        probability)
-    if not isinstance(init, str):
+    if isinstance(init, Segmentation) and init.method == "chan_vese" and \
+            init.means[0] != init.means[1]:
+        # seeded update: near the previous boundary, re-decide voxels by the previous frame's
+        # region test (its means; meaningful because the movie shares one normalization)
+        if seed_margin is None:
+            seed_margin = 2.5 * float(wvs.max())
+        u0 = _seeded_update(u0.astype(bool), work, sign * np.asarray(init.means), wvs,
+                            seed_margin, target, lambda1, lambda2).astype(np.int8)
+    elif not isinstance(init, str):
         if seed_margin is None:
             seed_margin = 2.5 * float(wvs.max()) if target == "sheet" else 0.0
         if seed_margin > 0:
