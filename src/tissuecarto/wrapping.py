@@ -838,7 +838,8 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         if left:
             # a fold remains next to an inserted vertex: let those move too, then cover again
             # with only insertions that do not fold
-            fit, left = untangle(fit, target, loc, rings=3, max_rounds=8)
+            flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
+            fit, left = untangle(fit, target, loc, rings=3, max_rounds=8, flipped=flips)
             fit, more = cover(fit, target, threshold=cover_threshold, max_rounds=1,
                               locator=loc, reject_flipped=True)
             inserted = np.concatenate([inserted, more])
