@@ -166,7 +166,8 @@ def test_shrinkwrap_step_with_rigid_registration_first():
     c, s = np.cos(0.05), np.sin(0.05)
     rot[:2, :2] = [[c, -s], [s, c]]
     rot[:3, 3] = [3.0, -2.0, 1.0]
-    w, info = shrinkwrap_step(key.transform(rot), target, keyframe=key, register=True)
+    w, info = shrinkwrap_step(key.transform(rot), target, keyframe=key, register=True,
+                              quality=True)
     fid = fidelity(w, target)
     assert fid.wrapped_to_target.max < 1e-6 and fid.target_to_wrapped.max <= 1.0
     assert info["flipped_faces"] == 0 and info["min_angle_deg"] > 0

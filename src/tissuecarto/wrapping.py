@@ -732,7 +732,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
 def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
                     max_edge: float | None = None, refine_rounds: int = 2,
                     cover_threshold: float | None = 0.3, cover_rounds: int = 1,
-                    register: bool = False, **options
+                    register: bool = False, quality: bool = False, **options
                     ) -> tuple[Mesh, dict]:
     """Propagation step of method ``"shrinkwrap"``: fit ``source`` (the previous frame's wrap)
     onto ``target``.
@@ -764,6 +764,8 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     register : bool
         Rigidly register ``source`` onto ``target`` first (point-to-plane ICP from the identity,
         :func:`tissuecarto.registration.register`); consecutive frames of a movie rarely need it.
+    quality : bool
+        Also report ``min_angle_deg``, the smallest triangle angle (costs a pass over all faces).
     **options
         Passed to :func:`fit_surface` (``iterations``, ``stiffness``, ``coverage``, ...).
 
@@ -771,7 +773,7 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     -------
     (Mesh, dict)
         The wrapped mesh and a report: fitting rounds, ``refined_vertices`` (vertices added),
-        ``inserted_vertices``, ``min_angle_deg`` (smallest triangle angle), ``flipped_faces``
+        ``inserted_vertices``, ``min_angle_deg`` (with ``quality``), ``flipped_faces``
         (left after untangling; 0 normally; tested
         exactly on the faces that turned by more than 45 degrees from the source's normals
         or are new, which is where flips can arise).
@@ -848,7 +850,8 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
         fit, left = untangle(fit, target, loc, flipped=flips)
     info["flipped_faces"] = left
-    from .metrics import triangle_min_angles
+    if quality:
+        from .metrics import triangle_min_angles
 
-    info["min_angle_deg"] = float(triangle_min_angles(fit).min())
+        info["min_angle_deg"] = float(triangle_min_angles(fit).min())
     return fit, info
