@@ -15,7 +15,7 @@ import numpy as np
 
 from .mesh import Mesh
 
-__all__ = ["midgut_meshes", "midgut_mesh", "MIDGUT_ATTRIBUTION", "N_MIDGUT_FRAMES"]
+__all__ = ["MIDGUT_ATTRIBUTION", "N_MIDGUT_FRAMES", "midgut_mesh", "midgut_meshes"]
 
 N_MIDGUT_FRAMES = 20
 MIDGUT_ATTRIBUTION = (
@@ -26,9 +26,9 @@ MIDGUT_ATTRIBUTION = (
 
 @lru_cache(maxsize=1)
 def _midgut_arrays() -> dict[str, np.ndarray]:
-    with resources.files("tissuecarto").joinpath("data/midgut.npz").open("rb") as fh:
-        with np.load(fh) as npz:
-            return {k: npz[k] for k in npz.files}
+    path = resources.files("tissuecarto").joinpath("data/midgut.npz")
+    with path.open("rb") as fh, np.load(fh) as npz:
+        return {k: npz[k] for k in npz.files}
 
 
 def midgut_mesh(frame: int) -> Mesh:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["TissuecartoError", "MeshFormatError", "VolumeFormatError", "ConfigError"]
+__all__ = ["ConfigError", "MeshFormatError", "TissuecartoError", "VolumeFormatError"]
 
 
 class TissuecartoError(Exception):

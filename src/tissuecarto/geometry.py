@@ -11,18 +11,18 @@ import numpy as np
 import scipy.sparse as sp
 
 __all__ = [
-    "face_normals",
-    "vertex_normals",
-    "face_areas",
-    "signed_areas_2d",
-    "cotangent_laplacian",
-    "uniform_laplacian",
-    "mass_matrix",
     "SurfaceLocator",
-    "closest_points",
     "barycentric_coordinates",
-    "interpolate_barycentric",
     "bounding_box_diagonal",
+    "closest_points",
+    "cotangent_laplacian",
+    "face_areas",
+    "face_normals",
+    "interpolate_barycentric",
+    "mass_matrix",
+    "signed_areas_2d",
+    "uniform_laplacian",
+    "vertex_normals",
 ]
 
 

@@ -35,9 +35,8 @@ def _as_index(a, what: str) -> np.ndarray:
         arr = arr.reshape(0, 3)
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise ValueError(f"{what} must have shape (m, 3), got {arr.shape}")
-    if arr.dtype.kind == "f":
-        if not np.all(arr == np.round(arr)):
-            raise ValueError(f"{what} must be integer indices")
+    if arr.dtype.kind == "f" and not np.all(arr == np.round(arr)):
+        raise ValueError(f"{what} must be integer indices")
     return np.ascontiguousarray(arr, dtype=np.int64)
 
 
@@ -114,7 +113,7 @@ class Mesh:
     def has_uv(self) -> bool:
         return self.uv is not None
 
-    def replace(self, **changes) -> "Mesh":
+    def replace(self, **changes) -> Mesh:
         """Return a new mesh with some fields replaced (cached quantities are dropped).
 
         Changing ``vertices`` or ``faces`` drops file normals unless they are given too, since
@@ -126,19 +125,19 @@ class Mesh:
         changes["_cache"] = {}
         return dataclasses.replace(self, **changes)
 
-    def copy(self) -> "Mesh":
+    def copy(self) -> Mesh:
         """A deep copy made of numpy array copies."""
-        cp = lambda a: None if a is None else a.copy()  # noqa: E731
+        cp = lambda a: None if a is None else a.copy()
         return Mesh(
             self.vertices.copy(), self.faces.copy(), cp(self.uv), cp(self.uv_faces),
             cp(self.normals), cp(self.normal_faces), self.name,
         )
 
-    def with_vertices(self, vertices: np.ndarray) -> "Mesh":
+    def with_vertices(self, vertices: np.ndarray) -> Mesh:
         """Same connectivity and UV map, new positions (file normals dropped)."""
         return self.replace(vertices=vertices)
 
-    def without_uv(self) -> "Mesh":
+    def without_uv(self) -> Mesh:
         return self.replace(uv=None, uv_faces=None)
 
     def __repr__(self) -> str:
@@ -186,7 +185,7 @@ class Mesh:
         return self.vertex_normals[self.faces]
 
     # ------------------------------------------------------------------ transforms
-    def transform(self, matrix: np.ndarray) -> "Mesh":
+    def transform(self, matrix: np.ndarray) -> Mesh:
         """Apply a 4x4 affine transform (column-vector convention) and return a new mesh.
 
         Positions map as ``x' = A x + t``. File normals map by the inverse transpose of ``A`` and
@@ -241,7 +240,7 @@ class Mesh:
         # components of the faces only: unreferenced vertices are no surfaces
         ncomp = len(np.unique(self.connected_components()[self.faces.ravel()])) if self.n_faces else 0
         b = len(self.boundary_loops())
-        return int(round((2 * ncomp - self.euler_characteristic() - b) / 2))
+        return round((2 * ncomp - self.euler_characteristic() - b) / 2)
 
     def is_manifold(self) -> bool:
         """Edge-manifold (no edge in more than two faces), vertex-manifold, consistently oriented."""
@@ -267,12 +266,12 @@ class Mesh:
         a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
         return (a + a.T).tocsr()
 
-    def remove_unreferenced(self) -> "Mesh":
+    def remove_unreferenced(self) -> Mesh:
         """Drop vertices (and UV vertices) that no face references."""
         used = np.zeros(self.n_vertices, bool)
         used[self.faces.ravel()] = True
         remap = np.cumsum(used) - 1
-        kw = dict(vertices=self.vertices[used], faces=remap[self.faces])
+        kw = {"vertices": self.vertices[used], "faces": remap[self.faces]}
         if self.uv is not None:
             uused = np.zeros(len(self.uv), bool)
             uused[self.uv_faces.ravel()] = True
@@ -280,10 +279,10 @@ class Mesh:
             kw.update(uv=self.uv[uused], uv_faces=uremap[self.uv_faces])
         return self.replace(**kw)
 
-    def submesh(self, face_mask: np.ndarray) -> "Mesh":
+    def submesh(self, face_mask: np.ndarray) -> Mesh:
         """The mesh of the selected faces (boolean mask or indices), unreferenced vertices dropped."""
         sel = np.asarray(face_mask)
-        kw = dict(faces=self.faces[sel])
+        kw = {"faces": self.faces[sel]}
         if self.uv is not None:
             kw["uv_faces"] = self.uv_faces[sel]
             kw["uv"] = self.uv
@@ -336,7 +335,7 @@ class Mesh:
         self._require_uv()
         return seam_edges(self.faces, self.uv_faces)
 
-    def cut_along_seams(self) -> "Mesh":
+    def cut_along_seams(self) -> Mesh:
         """A mesh whose 3D vertices are the UV vertices: one 3D vertex per UV vertex.
 
         The result's ``faces`` equal the input's ``uv_faces``; seams become boundaries.
@@ -346,7 +345,7 @@ class Mesh:
         verts = self.vertices[np.maximum(idx, 0)]
         return self.replace(vertices=verts, faces=self.uv_faces.copy(), uv_faces=self.uv_faces.copy())
 
-    def glue_seams(self, tolerance: float = 1e-9) -> "Mesh":
+    def glue_seams(self, tolerance: float = 1e-9) -> Mesh:
         """Merge 3D vertices at the same position (within ``tolerance`` µm), keeping the UV map.
 
         The inverse of :meth:`cut_along_seams` for meshes whose seams were cut.

@@ -12,12 +12,12 @@ from .mesh import Mesh
 __all__ = [
     "DistanceStats",
     "Fidelity",
+    "area_distortion",
+    "count_flipped_normals",
     "fidelity",
+    "flipped_uv_triangles",
     "surface_distances",
     "triangle_min_angles",
-    "area_distortion",
-    "flipped_uv_triangles",
-    "count_flipped_normals",
 ]
 
 
@@ -30,7 +30,7 @@ class DistanceStats:
     mean: float
 
     @classmethod
-    def of(cls, d: np.ndarray) -> "DistanceStats":
+    def of(cls, d: np.ndarray) -> DistanceStats:
         d = np.asarray(d, dtype=np.float64)
         if d.size == 0:
             return cls(float("nan"), float("nan"), float("nan"))

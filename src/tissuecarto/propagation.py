@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import importlib
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 from .mesh import Mesh
 from .metrics import Fidelity, fidelity
 
-__all__ = ["propagate", "PropagationResult", "METHODS", "register_method"]
+__all__ = ["METHODS", "PropagationResult", "propagate", "register_method"]
 
 
 @dataclass(frozen=True)
