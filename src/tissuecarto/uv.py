@@ -16,11 +16,10 @@ Repair
     That is the fixed point that explicit neighbour-averaging iterations converge to.
 
 Islands and masks
-    :func:`uv_islands` labels the connected pieces of the UV layout, :func:`rasterize_uv`
-    finds the UV triangle and barycentric coordinates of every pixel of a grid (the UV grid
-    convention of the package: pixel (i, j) of an n-grid samples
-    ``uv = (j / (n - 1), 1 - i / (n - 1))``, UVs outside [0, 1] wrap modulo 1), and
-    :func:`uv_mask` is its coverage.
+    :func:`uv_islands` labels the connected pieces of the UV layout; :func:`uv_mask` is the
+    coverage of a UV grid (the UV grid convention of the package: pixel (i, j) of an n-grid
+    samples ``uv = (j / (n - 1), 1 - i / (n - 1))``, UVs outside [0, 1] wrap modulo 1), from
+    :func:`tissuecarto.projection.rasterize_uv`.
 """
 
 from __future__ import annotations
@@ -42,7 +41,6 @@ __all__ = [
     "make_uv",
     "planar_uv",
     "principal_axes",
-    "rasterize_uv",
     "repair_uv",
     "spherical_uv",
     "uv_boundary_vertices",
@@ -472,104 +470,15 @@ def _harmonic_fill(lap: sp.csr_matrix, uv: np.ndarray, free: np.ndarray) -> np.n
     return out
 
 
-# ---------------------------------------------------------------------- rasterization
-def _pixel_uv(grid: int) -> tuple[np.ndarray, np.ndarray]:
-    t = np.arange(grid) / (grid - 1)
-    return t, 1.0 - t  # u of column j, v of row i
+# ---------------------------------------------------------------------- coverage
+def uv_mask(mesh: Mesh, grid: int = 256) -> np.ndarray:
+    """(n, n) bool: pixels of a UV grid covered by the UV layout.
 
-
-def rasterize_uv(mesh: Mesh, grid: int = 256, wrap: bool = True, chunk: int = 2_000_000
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Which UV triangle covers each pixel of a UV grid, and where.
-
-    Parameters
-    ----------
-    mesh : Mesh
-        With a UV map.
-    grid : int
-        Grid size n; pixel (i, j) samples ``uv = (j / (n - 1), 1 - i / (n - 1))``.
-    wrap : bool
-        Treat UVs modulo 1: triangles reaching outside [0, 1]² also cover the pixels of their
-        integer-shifted copies.
-    chunk : int
-        Candidate pixels processed at once (bounds the memory use).
-
-    Returns
-    -------
-    face : (n, n) int64
-        Index of the covering face, -1 where no triangle covers the pixel. Where triangles
-        overlap (flipped regions) the one with the highest index wins, deterministically.
-    bary : (n, n, 3) float64
-        Barycentric coordinates of the pixel in that face (NaN outside).
+    Pixel (i, j) samples ``uv = (j / (n - 1), 1 - i / (n - 1))``; UVs are taken modulo 1, as in
+    projection. This is the coverage of :func:`tissuecarto.projection.rasterize_uv`, the one
+    rasterizer of the package.
     """
     _require_uv(mesh)
-    grid = int(grid)
-    if grid < 2:
-        raise ValueError(f"grid must be >= 2, got {grid}")
-    tri = mesh.uv[mesh.uv_faces]  # (m, 3, 2)
-    fid = np.arange(mesh.n_faces)
-    if wrap:
-        # the map is periodic on [0, 1): a triangle touching u = 1 exactly is not copied
-        lo = np.floor(tri.min(axis=1))
-        hi = np.maximum(np.ceil(tri.max(axis=1)) - 1, lo)
-        # copies shifted by -k for every integer cell k the triangle touches
-        nx = (hi[:, 0] - lo[:, 0] + 1).astype(np.int64)
-        ny = (hi[:, 1] - lo[:, 1] + 1).astype(np.int64)
-        cnt = nx * ny
-        if np.any(cnt > 1) or np.any(lo != 0):
-            rep = np.repeat(fid, cnt)
-            k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-            sx = lo[rep, 0] + k % nx[rep]
-            sy = lo[rep, 1] + k // nx[rep]
-            tri = tri[rep] - np.stack([sx, sy], axis=1)[:, None, :]
-            fid = rep
-    s = grid - 1
-    # pixel index ranges: column j from u, row i from v (i = (1 - v) s)
-    j0 = np.clip(np.ceil(tri[:, :, 0].min(axis=1) * s - 1e-9), 0, s).astype(np.int64)
-    j1 = np.clip(np.floor(tri[:, :, 0].max(axis=1) * s + 1e-9), -1, s).astype(np.int64)
-    i0 = np.clip(np.ceil((1 - tri[:, :, 1].max(axis=1)) * s - 1e-9), 0, s).astype(np.int64)
-    i1 = np.clip(np.floor((1 - tri[:, :, 1].min(axis=1)) * s + 1e-9), -1, s).astype(np.int64)
-    w = np.maximum(j1 - j0 + 1, 0)
-    h = np.maximum(i1 - i0 + 1, 0)
-    cnt = w * h
-    face_img = np.full(grid * grid, -1, dtype=np.int64)
-    bary_img = np.full((grid * grid, 3), np.nan)
-    keep = np.flatnonzero(cnt > 0)
-    # chunks of triangles with a bounded number of candidate pixels
-    csum = np.cumsum(cnt[keep])
-    bounds = np.searchsorted(csum, np.arange(0, csum[-1] if len(csum) else 0, chunk), "left")
-    bounds = np.unique(np.concatenate([bounds, [len(keep)]]))
-    start = 0
-    for stop in bounds.tolist():
-        if stop <= start:
-            continue
-        t = keep[start:stop]
-        start = stop
-        c = cnt[t]
-        rep = np.repeat(np.arange(len(t)), c)
-        k = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
-        tt = t[rep]
-        jj = j0[tt] + k % w[tt]
-        ii = i0[tt] + k // w[tt]
-        pu = jj / s
-        pv = 1.0 - ii / s
-        a, b, cc = tri[tt, 0], tri[tt, 1], tri[tt, 2]
-        v0x, v0y = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
-        v1x, v1y = cc[:, 0] - a[:, 0], cc[:, 1] - a[:, 1]
-        v2x, v2y = pu - a[:, 0], pv - a[:, 1]
-        den = v0x * v1y - v1x * v0y
-        with np.errstate(divide="ignore", invalid="ignore"):
-            l1 = (v2x * v1y - v1x * v2y) / den
-            l2 = (v0x * v2y - v2x * v0y) / den
-        l0 = 1.0 - l1 - l2
-        eps = -1e-10
-        inside = (l0 >= eps) & (l1 >= eps) & (l2 >= eps) & (den != 0)
-        pix = (ii * grid + jj)[inside]
-        face_img[pix] = fid[tt[inside]]
-        bary_img[pix] = np.stack([l0, l1, l2], axis=1)[inside]
-    return face_img.reshape(grid, grid), bary_img.reshape(grid, grid, 3)
+    from .projection import rasterize_uv
 
-
-def uv_mask(mesh: Mesh, grid: int = 256, wrap: bool = True) -> np.ndarray:
-    """(n, n) bool: pixels of a UV grid covered by the UV layout (see :func:`rasterize_uv`)."""
-    return rasterize_uv(mesh, grid, wrap=wrap)[0] >= 0
+    return rasterize_uv(mesh, grid).mask
