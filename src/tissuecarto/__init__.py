@@ -8,6 +8,7 @@ from .io import read_mesh, write_mesh
 from .io.outputs import write_projection
 from .io.volumes import Volume, normalize_quantiles, read_volume, subsample
 from .mesh import Mesh
+from .metrics import Fidelity, area_distortion, fidelity, triangle_min_angles
 from .moebius import moebius_step, wrap_moebius, wrap_via_cylinder, wrap_via_disk, wrap_via_sphere
 from .movie import MovieRun, run_movie
 from .parametrize import (
@@ -26,6 +27,7 @@ from .projection import (
     rasterize_uv,
     vertex_field_to_image,
 )
+from .propagation import METHODS, PropagationResult, propagate
 from .registration import (
     RegistrationError,
     RegistrationWarning,
@@ -77,7 +79,9 @@ from .wrapping import (
 )
 
 __all__ = [
+    "METHODS",
     "ConfigError",
+    "Fidelity",
     "FlippedNormalsWarning",
     "FlippedUVWarning",
     "Mesh",
@@ -86,6 +90,7 @@ __all__ = [
     "MovieRun",
     "ParametrizationWarning",
     "Projection",
+    "PropagationResult",
     "RegistrationError",
     "RegistrationWarning",
     "Segmentation",
@@ -97,9 +102,11 @@ __all__ = [
     "VolumeFormatError",
     "__version__",
     "align_by_inertia",
+    "area_distortion",
     "correspondence_error",
     "cover",
     "cylindrical_uv",
+    "fidelity",
     "fit_surface",
     "flipped_faces",
     "flipped_triangles",
@@ -122,6 +129,7 @@ __all__ = [
     "planar_uv",
     "procrustes",
     "project",
+    "propagate",
     "rasterize_uv",
     "read_mesh",
     "read_volume",
@@ -144,6 +152,7 @@ __all__ = [
     "subdivide_adaptive",
     "subsample",
     "synthetic_movie",
+    "triangle_min_angles",
     "untangle",
     "uv_drift",
     "uv_islands",
