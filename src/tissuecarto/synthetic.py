@@ -373,7 +373,11 @@ def remesh(mesh: Mesh, target_length: float, method: str = "isotropic",
         Random seed for 'jitter'.
     """
     if method == "isotropic":
-        import pymeshlab
+        try:
+            import pymeshlab
+        except ImportError as exc:
+            raise ImportError("synthetic remeshing='isotropic' needs pymeshlab: pip install "
+                              "'tissuecarto[remesh]' (or use remeshing='jitter')") from exc
 
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(vertex_matrix=mesh.vertices, face_matrix=mesh.faces))
