@@ -53,43 +53,60 @@ class FlippedNormalsWarning(UserWarning):
 
 
 # ---------------------------------------------------------------------- helpers
-def _graph_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
-    """(n, n) PSD graph Laplacian ``D - A`` with unit edge weights (built without sorting)."""
-    i = faces.ravel()
-    j = np.roll(faces, -1, axis=1).ravel()
-    a = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
-    a = a + a.T
-    a.data[:] = 1.0
-    d = np.asarray(a.sum(axis=1)).ravel()
-    return (sp.diags(d) - a).tocsr()
-
-
 def _mask(index: np.ndarray, n: int) -> np.ndarray:
     m = np.zeros(n, dtype=bool)
     m[index] = True
     return m
 
 
+def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m, 3) un-normalized face normals (twice the area), component by component."""
+    p0 = vertices[faces[:, 0]]
+    e1 = vertices[faces[:, 1]] - p0
+    e2 = vertices[faces[:, 2]] - p0
+    fn = np.empty((len(faces), 3))
+    fn[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
+    fn[:, 1] = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
+    fn[:, 2] = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    return fn
+
+
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) area-weighted unit vertex normals (bincount instead of ``np.add.at``)."""
-    v = vertices
-    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    n = len(v)
-    out = np.zeros((n, 3))
-    for c in range(3):
-        for k in range(3):
-            out[:, k] += np.bincount(faces[:, c], weights=fn[:, k], minlength=n)
-    ln = np.linalg.norm(out, axis=1, keepdims=True)
+    fn = _face_cross(vertices, faces)
+    n = len(vertices)
+    idx = faces.T.ravel()
+    out = np.empty((n, 3))
+    for k in range(3):
+        out[:, k] = np.bincount(idx, weights=np.tile(fn[:, k], 3), minlength=n)
+    ln = np.sqrt(np.einsum("ij,ij->i", out, out))[:, None]
     return np.divide(out, ln, out=np.zeros_like(out), where=ln > 0)
 
 
 def _adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
-    i = faces.ravel()
-    j = np.roll(faces, -1, axis=1).ravel()
-    a = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
+    """(n, n) symmetric 0/1 vertex adjacency (edges of ``faces``), empty diagonal."""
+    f = np.asarray(faces, dtype=np.int64)
+    i = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    j = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    keep = i != j
+    a = sp.coo_matrix((np.ones(int(keep.sum())), (i[keep], j[keep])), shape=(n, n)).tocsr()
     a = a + a.T
     a.data[:] = 1.0
     return a
+
+
+def _umbrella_rows(adjacency: sp.csr_matrix, rows: np.ndarray) -> sp.csr_matrix:
+    """Rows ``rows`` of the uniform umbrella operator ``D^-1 A - I`` (see
+    :func:`tissuecarto.smoothing.umbrella_operator`), (len(rows), n), from the adjacency."""
+    n = adjacency.shape[0]
+    a = adjacency[rows]
+    deg = np.diff(a.indptr).astype(np.float64)
+    inv = np.divide(1.0, deg, out=np.zeros_like(deg), where=deg > 0)
+    a = sp.csr_matrix((a.data * np.repeat(inv, np.diff(a.indptr)), a.indices, a.indptr),
+                      shape=a.shape)
+    eye = sp.csr_matrix(((deg > 0).astype(np.float64), (np.arange(len(rows)), rows)),
+                        shape=(len(rows), n))
+    return (a - eye).tocsr()
 
 
 def _locator(target: Mesh, locator: SurfaceLocator | None) -> SurfaceLocator:
@@ -225,7 +242,7 @@ def shrinkwrap(source: Mesh, target: Mesh, smooth_target: int = 1, smooth_wrappe
 def smooth_on_surface(mesh: Mesh, target: Mesh, iterations: int = 10, step: float = 0.5,
                       tangential: bool = True, weights: str = "uniform",
                       locator: SurfaceLocator | None = None, fixed=None,
-                      active=None) -> Mesh:
+                      active=None, *, adjacency: sp.csr_matrix | None = None) -> Mesh:
     """Laplacian smoothing constrained to the target surface.
 
     Each iteration moves every vertex a fraction ``step`` toward its neighbours' mean (only the
@@ -251,6 +268,9 @@ def smooth_on_surface(mesh: Mesh, target: Mesh, iterations: int = 10, step: floa
     active : (n,) bool, optional
         Only these vertices move (the others are fixed); restricts the closest-point queries to
         them, which makes local untangling cheap.
+    adjacency : (n, n) scipy.sparse.csr_matrix, optional
+        The 0/1 vertex adjacency of ``mesh`` when already built (uniform weights only); the
+        umbrella operator is then formed for the moving rows only.
 
     Returns
     -------
@@ -268,7 +288,11 @@ def smooth_on_surface(mesh: Mesh, target: Mesh, iterations: int = 10, step: floa
         else:
             move[f.astype(np.int64)] = False
     idx = np.flatnonzero(move)
-    u = umbrella_operator(mesh.vertices, mesh.faces, weights)[idx]
+    if weights == "uniform":
+        adj = _adjacency(mesh.faces, n) if adjacency is None else adjacency
+        u = _umbrella_rows(adj, idx)
+    else:
+        u = umbrella_operator(mesh.vertices, mesh.faces, weights)[idx]
     x = mesh.vertices.copy()
     tnormals = target.face_normals
     _, face, _, _ = loc.query(x[idx])
@@ -331,15 +355,19 @@ def _flip_candidates(mesh: Mesh, reference_normals: np.ndarray, min_cos: float =
     nref = len(reference_normals)
     new = (f >= nref).any(axis=1)
     fc = np.minimum(f, nref - 1)
-    mean = reference_normals[fc].sum(axis=1)
-    cos = np.einsum("ij,ij->i", mesh.face_normals, mean) / np.maximum(
-        np.linalg.norm(mean, axis=1), 1e-300)
-    return np.flatnonzero(new | (cos < min_cos))
+    mean = reference_normals[fc[:, 0]] + reference_normals[fc[:, 1]] + \
+        reference_normals[fc[:, 2]]
+    fn = _face_cross(mesh.vertices, f)
+    dot = np.einsum("ij,ij->i", fn, mean)
+    # cos < min_cos  <=>  dot < min_cos |fn| |mean| (degenerate faces are candidates)
+    lim = min_cos * np.sqrt(np.einsum("ij,ij->i", fn, fn) * np.einsum("ij,ij->i", mean, mean))
+    return np.flatnonzero(new | (dot < lim) | (dot == 0.0))
 
 
 def untangle(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None, rings: int = 2,
              iterations: int = 5, max_rounds: int = 6, step: float = 0.5, fixed=None,
-             flipped: np.ndarray | None = None) -> tuple[Mesh, int]:
+             flipped: np.ndarray | None = None, *, adjacency: sp.csr_matrix | None = None
+             ) -> tuple[Mesh, int]:
     """Remove flipped faces of a mesh lying on ``target`` by local on-surface smoothing.
 
     The vertices of flipped faces (see :func:`flipped_faces`) and ``rings`` rings around them
@@ -358,6 +386,8 @@ def untangle(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None, ri
     fixed : (n,) bool or int array, optional
     flipped : (p,) int64, optional
         Indices of the flipped faces when already known (skips the full test).
+    adjacency : (n, n) scipy.sparse.csr_matrix, optional
+        The 0/1 vertex adjacency of ``mesh`` when already built.
 
     Returns
     -------
@@ -372,14 +402,14 @@ def untangle(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None, ri
     flipped = np.asarray(flipped, dtype=np.int64)
     if len(flipped) == 0:
         return mesh, 0
-    adj = _adjacency(mesh.faces, mesh.n_vertices)
+    adj = _adjacency(mesh.faces, mesh.n_vertices) if adjacency is None else adjacency
     out = mesh
     for r in range(int(max_rounds)):
         bad = np.zeros(mesh.n_vertices, dtype=bool)
         bad[mesh.faces[flipped].ravel()] = True
         active = _dilate_vertices(bad, adj, rings + r)
         out = smooth_on_surface(out, target, iterations=iterations, step=step, locator=loc,
-                                active=active, fixed=fixed)
+                                active=active, fixed=fixed, adjacency=adj)
         # only faces touching the moved region can have changed
         touched = np.flatnonzero(active[mesh.faces].any(axis=1))
         still = np.setdiff1d(flipped, touched)
@@ -416,7 +446,6 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
     reject_flipped : bool
         Skip insertions whose new triangles would be flipped against the target (see
         :func:`flipped_faces`); otherwise make them and leave the untangling to the caller.
-
     Returns
     -------
     mesh : Mesh
@@ -441,7 +470,7 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
         face = np.zeros(len(tv), dtype=np.int64)
         bary = np.zeros((len(tv), 3))
         vn = _vertex_normals(out.vertices, out.faces)
-        tree = cKDTree(out.vertices)
+        tree = cKDTree(out.vertices, balanced_tree=False, compact_nodes=False)
         dnear, near = tree.query(tv)
         off = np.abs(np.einsum("ij,ij->i", tv - out.vertices[near], vn[near]))
         side = out.vertices[out.faces[:, 1]] - out.vertices[out.faces[:, 0]]
@@ -471,18 +500,18 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
         _, first = np.unique(face[pick], return_index=True)
         pick = pick[first]
         trial = insert_vertices(out, face[pick], bary[pick], positions=tv[pick])
-        # the 3 new faces of insertion i are rows m0 + i, m0 + p + i, m0 + 2p + i
-        p = len(pick)
-        m0 = trial.n_faces - 3 * p
-        bad = _flipped_subset(trial, target, tloc, np.arange(m0, trial.n_faces)) \
-            if reject_flipped else np.zeros(0, dtype=np.int64)
-        if len(bad):
-            good = np.ones(p, dtype=bool)
-            good[(bad - m0) % p] = False
-            pick = pick[good]
-            if len(pick) == 0:
-                break
-            trial = insert_vertices(out, face[pick], bary[pick], positions=tv[pick])
+        if reject_flipped:
+            # the 3 new faces of insertion i are rows m0 + i, m0 + p + i, m0 + 2p + i
+            p = len(pick)
+            m0 = trial.n_faces - 3 * p
+            bad = _flipped_subset(trial, target, tloc, np.arange(m0, trial.n_faces))
+            if len(bad):
+                good = np.ones(p, dtype=bool)
+                good[(bad - m0) % p] = False
+                pick = pick[good]
+                if len(pick) == 0:
+                    break
+                trial = insert_vertices(out, face[pick], bary[pick], positions=tv[pick])
         out = trial
     return out, np.arange(n0, out.n_vertices)
 
@@ -583,8 +612,9 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         raise ValueError("stiffness and coverage must be non-negative")
     if coverage_mode not in ("vertex", "surface"):
         raise ValueError(f"coverage_mode must be 'vertex' or 'surface', got {coverage_mode!r}")
-    k = _graph_laplacian(faces, n)
     adj = _adjacency(faces, n)
+    deg = np.diff(adj.indptr).astype(np.float64)
+    k = (sp.diags(deg) - adj).tocsr()  # membrane (graph) Laplacian
     tv = target.vertices
     tn = target.vertex_normals
     ratio = n / max(len(tv), 1)
@@ -618,7 +648,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
                "w2t_mean": float(d_fwd.mean())}
         seed = np.zeros(n, dtype=bool)
         seed[queried[d_fwd > 0.5 * tol_w2t]] = True
-        bm = None
+        bm = cov_diag = None
         if coverage > 0 and coverage_mode == "vertex":
             # nearest fitted vertex of every target vertex; distance along that vertex's
             # normal (the point-to-tangent-plane distance) measures and pulls
@@ -627,7 +657,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
             if vn is None:
                 vn = _vertex_normals(x, faces)
             tp = tv[pts]
-            _, near = cKDTree(x).query(tp)
+            _, near = cKDTree(x, balanced_tree=False, compact_nodes=False).query(tp)
             prev_near[pts] = near
             off = np.einsum("ij,ij->i", tp - x[near], vn[near])
             ok = np.abs(off) > coverage_threshold
@@ -640,9 +670,12 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
                 break
             seed[near[dist > 0.5 * tol_t2w]] = True
             sel = np.flatnonzero(ok)
-            bm = sp.csr_matrix((np.ones(len(sel)), (np.arange(len(sel)), near[sel])),
-                               shape=(len(sel), n))
-            tsel = x[near[sel]] + off[sel, None] * vn[near[sel]]
+            # one fitted vertex per term: B^T B is diagonal (pair counts), B^T t a bincount
+            ns = near[sel]
+            tsel = x[ns] + off[sel, None] * vn[ns]
+            cov_diag = np.bincount(ns, minlength=n).astype(np.float64)
+            cov_rhs = np.column_stack([np.bincount(ns, weights=tsel[:, j], minlength=n)
+                                       for j in range(3)])
         elif coverage > 0:
             # closest points on the part of the fit that moved (all of it in round one)
             moving = np.arange(len(faces)) if len(queried) == n else \
@@ -686,8 +719,11 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         rnd["active"] = len(act)
         a_mat = sp.diags(w_all)
         rhs = w_all[:, None] * c_all
+        w = coverage * ratio
+        if cov_diag is not None:
+            a_mat = a_mat + sp.diags(w * cov_diag)
+            rhs = rhs + w * cov_rhs
         if bm is not None:
-            w = coverage * ratio
             a_mat = a_mat + w * (bm.T @ bm)
             rhs = rhs + w * (bm.T @ tsel)
         if lam > 0:
@@ -807,7 +843,8 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         opts.setdefault("stiffness", 0.5)
         new = np.zeros(refined.n_vertices, dtype=bool)
         new[fit.n_vertices:] = True
-        near = _dilate_vertices(new, _adjacency(refined.faces, refined.n_vertices), 3)
+        adj = _adjacency(refined.faces, refined.n_vertices)
+        near = _dilate_vertices(new, adj, 3)
         fit, more = fit_surface(refined, target, locator=loc, return_info=True, project=False,
                                 active=near, **opts)
         info["rounds"] += more["rounds"]
@@ -817,6 +854,7 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         known_c[f2], known[f2] = c2[f2], True
     else:
         fit = refined
+        adj = None
     # project: closest points measured at the current positions are reused
     c = known_c.copy()
     stale = np.flatnonzero(~known)
@@ -827,7 +865,7 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     # exact flip tests only where a face turned away from the source's normals or is new
     ref_normals = _vertex_normals(source.vertices, source.faces)
     flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
-    fit, _ = untangle(fit, target, loc, flipped=flips)
+    fit, _ = untangle(fit, target, loc, flipped=flips, adjacency=adj)
     info["inserted_vertices"] = 0
     left = 0
     if cover_threshold is not None and np.isfinite(cover_threshold):
@@ -835,13 +873,16 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         fit, inserted = cover(fit, target, threshold=cover_threshold, max_rounds=cover_rounds,
                               locator=loc, reject_flipped=False)
         flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
-        fit, left = untangle(fit, target, loc, fixed=inserted, flipped=flips, max_rounds=3)
+        adj = _adjacency(fit.faces, fit.n_vertices) if len(flips) else None
+        fit, left = untangle(fit, target, loc, fixed=inserted, flipped=flips, max_rounds=3,
+                             adjacency=adj)
         info["cover_fallback"] = bool(left)
         if left:
             # a fold remains next to an inserted vertex: let those move too, then cover again
             # with only insertions that do not fold
             flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
-            fit, left = untangle(fit, target, loc, rings=3, max_rounds=8, flipped=flips)
+            fit, left = untangle(fit, target, loc, rings=3, max_rounds=8, flipped=flips,
+                                 adjacency=adj)
             fit, more = cover(fit, target, threshold=cover_threshold, max_rounds=1,
                               locator=loc, reject_flipped=True)
             inserted = np.concatenate([inserted, more])
