@@ -11,7 +11,10 @@ keyframes carry a UV map, every mesh overlaps its volume, channels exist), then
    nearest keyframe at or before it (frames before the first keyframe: the first), with
    ``"backward"`` the nearest at or after it. Chained regimes (rigid, shrinkwrap) start from the
    neighbouring frame's result on the way from the keyframe, the others (fixed, moebius) from
-   the keyframe itself, which makes them independent and parallel. ``auto`` tries
+   the keyframe itself, which makes them independent and parallel (``moebius`` also tries
+   registering the keyframe and relaxing it along the surface, see :func:`_run_regime`; the
+   option ``relax = "membrane" | "arap" | "none"`` under ``[wrapping.options.moebius]``
+   chooses that relaxation). ``auto`` tries
    ``fixed, rigid, shrinkwrap, moebius`` in that order and keeps the first whose fidelity
    (p95 distance in µm, both ways) is within ``fidelity_threshold``, else the best one;
 2. **projects** each frame's volume onto its wrapped mesh (independent, parallel: local worker
@@ -245,6 +248,7 @@ def _step_options(step: Callable, regime: str, options: dict) -> dict:
     import inspect
 
     opts = dict(options.get(regime, {}))
+    opts.pop("relax", None)  # the movie's own option (see _run_regime), not the step's
     try:
         sig = inspect.signature(step).parameters
     except (TypeError, ValueError):  # pragma: no cover
@@ -299,10 +303,14 @@ def _run_regime(r: str, source: Mesh, target: Mesh, keyframe: Mesh, options: dic
 
     ``shrinkwrap``: register the previous frame's result onto the target (``register`` kind,
     ICP from the identity since consecutive frames are close), then shrink-wrap.
-    ``moebius``: the Moebius map from the keyframe; then, unless ``register == 'none'``, a
-    transform fitted to its correspondences seeds an ICP of the keyframe onto the target and
-    a shrink-wrap; of the two results the one with the lower area distortion (p95 of the
-    |log2 area ratio| to the keyframe) is kept — the material moves smoothly.
+    ``moebius``: the Moebius map from the keyframe; then, unless ``register == 'none'``, two
+    registered alternatives: a transform fitted to its correspondences seeds an ICP of the
+    keyframe onto the target and a shrink-wrap; and an ICP from the inertia prealignment, a
+    shrink-wrap and a tangential relaxation towards the registered keyframe (the regime's
+    ``relax`` option, :func:`_relax`), considered only where its fidelity is within 1.5x
+    (+ 0.05 µm) of the Moebius wrap's. Of these the one with the lowest area distortion (p95
+    of the |log2 area ratio| to the keyframe) is kept — the material moves smoothly. Every
+    candidate starts from the keyframe, so frames stay independent.
     """
     from .propagation import _resolve
 
@@ -313,17 +321,54 @@ def _run_regime(r: str, source: Mesh, target: Mesh, keyframe: Mesh, options: dic
     wrapped, extra = step(src, target, keyframe=keyframe, **_step_options(step, r, options))
     if r == "moebius" and register != "none" and wrapped.n_vertices == keyframe.n_vertices:
         from .registration import procrustes
+        from .registration import register as register_fn
 
         scale, shear = _REGISTER_KINDS[register]
         T0 = procrustes(keyframe.vertices, wrapped.vertices, scale=scale, shear=shear)
         alt, alt_extra = _register_then_wrap(keyframe, target, keyframe, register, T0, options)
+        # also from the inertia prealignment (the Moebius map leaves a residual even for a
+        # rigid turn; a registration recovers rigid and affine motion almost exactly), then a
+        # tangential relaxation towards the registered keyframe; it competes only where it
+        # fits the target about as well as the Moebius wrap (a wrong inertia alignment of a
+        # nearly symmetric shape, or a bend, leaves it off the surface)
+        from .metrics import fidelity
+
+        T1, _ = register_fn(keyframe, target, scale=scale, shear=shear, prealign=True,
+                            point_to_plane=False)
+        alt1, alt1_extra = _register_then_wrap(keyframe, target, keyframe, register, T1,
+                                               options)
+        alt1, alt1_extra = _relax(alt1, alt1_extra, keyframe, target, options)
+        f0 = _fidelity_score(fidelity(wrapped, target).as_dict())
+        f2 = _fidelity_score(fidelity(alt1, target).as_dict())
         d0, d1 = _distortion_p95(wrapped, keyframe), _distortion_p95(alt, keyframe)
-        extra = dict(extra, refined_by_registration=bool(d1 < d0),
-                     distortion_p95={"moebius": d0, "registered": d1})
-        if d1 < d0:
-            wrapped, extra = alt, dict(alt_extra, **{k: v for k, v in extra.items()
-                                                     if k not in alt_extra})
+        d2 = _distortion_p95(alt1, keyframe) if f2 <= 1.5 * f0 + 0.05 else float("inf")
+        best = int(np.argmin([d0, d1, d2]))
+        extra = dict(extra, refined_by_registration=bool(best > 0),
+                     fidelity_p95={"moebius": f0, "prealigned": f2},
+                     registration_start=["moebius", "moebius_fit", "prealign"][best],
+                     distortion_p95={"moebius": d0, "registered": d1, "prealigned": d2})
+        if best:
+            a, a_extra = (alt, alt_extra) if best == 1 else (alt1, alt1_extra)
+            wrapped, extra = a, dict(a_extra, **{k: v for k, v in extra.items()
+                                                 if k not in a_extra})
     return wrapped, extra
+
+
+def _relax(mesh: Mesh, extra: dict, keyframe: Mesh, target: Mesh, options: dict
+           ) -> tuple[Mesh, dict]:
+    """Tangential relaxation of a registered-then-wrapped keyframe (``moebius`` regime):
+    :func:`tissuecarto.relax.relax_on_surface` with the registered keyframe as rest shape, so
+    the distortion is minimized relative to the keyframe (frames stay independent). The
+    ``relax`` option of the regime: ``'membrane'`` (default), ``'arap'`` or ``'none'``."""
+    kind = options.get("moebius", {}).get("relax", "membrane")
+    if kind in (None, "none", False) or mesh.faces.shape != keyframe.faces.shape:
+        return mesh, extra
+    from .relax import relax_on_surface
+
+    T = np.asarray(extra["registration"]["transform"], dtype=np.float64)
+    relaxed, rep = relax_on_surface(mesh, keyframe.transform(T), target, iterations=2,
+                                    energy=str(kind))
+    return relaxed, dict(extra, relax=dict(rep, energy=str(kind)))
 
 
 def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
