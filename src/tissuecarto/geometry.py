@@ -152,6 +152,21 @@ class SurfaceLocator:
         bary = barycentric_coordinates(c, *_tri(self.vertices, self.faces[idx]))
         return np.sqrt(np.maximum(sq, 0.0)), idx, c, bary
 
+    def closest(self, points: np.ndarray):
+        """Like :meth:`query` without the barycentric coordinates (cheaper).
+
+        Returns
+        -------
+        distance : (p,) float64
+        face : (p,) int64
+        closest : (p, 3) float64
+        """
+        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(p) == 0:
+            return np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3))
+        sq, idx, c = self._tree.squared_distance(self.vertices, self.faces, p)
+        return np.sqrt(np.maximum(sq, 0.0)), np.asarray(idx, dtype=np.int64), np.asarray(c)
+
     def distance(self, points: np.ndarray) -> np.ndarray:
         """(p,) unsigned distances from points to the surface."""
         p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)

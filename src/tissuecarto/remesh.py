@@ -34,9 +34,9 @@ def _face_edges(faces: np.ndarray, n: int):
 
     Side ``k`` of face ``f`` joins corners ``k`` and ``k + 1``.
     """
-    he = np.stack([faces, np.roll(faces, -1, axis=1)], axis=-1)  # (m, 3, 2)
-    key = np.sort(he, axis=-1)
-    key = key[..., 0].astype(np.int64) * (n + 1) + key[..., 1]
+    f = np.asarray(faces, dtype=np.int64)
+    g = f[:, [1, 2, 0]]  # the other end of side k
+    key = np.minimum(f, g) * (n + 1) + np.maximum(f, g)
     ukey, inv = np.unique(key.ravel(), return_inverse=True)
     edges = np.stack([ukey // (n + 1), ukey % (n + 1)], axis=1)
     return edges, inv.reshape(faces.shape)

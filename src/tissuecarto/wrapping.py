@@ -187,7 +187,7 @@ def flipped_faces(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = Non
     loc = _locator(target, locator)
     v = mesh.vertices[mesh.faces]
     n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-    _, face, _, _ = loc.query(v.mean(axis=1))
+    _, face, _ = loc.closest(v.mean(axis=1))
     tn = target.face_normals[face]
     return np.einsum("ij,ij->i", n, tn) <= 0.0
 
@@ -221,7 +221,7 @@ def shrinkwrap(source: Mesh, target: Mesh, smooth_target: int = 1, smooth_wrappe
     """
     _check_target(source, target)
     loc = _locator(target, locator)
-    _, _, closest, _ = loc.query(source.vertices)
+    _, _, closest = loc.closest(source.vertices)
     wrapped = source.with_vertices(closest)
     if smooth_target > 0:
         wrapped = smooth_on_surface(wrapped, target, iterations=int(smooth_target), locator=loc)
@@ -295,13 +295,13 @@ def smooth_on_surface(mesh: Mesh, target: Mesh, iterations: int = 10, step: floa
         u = umbrella_operator(mesh.vertices, mesh.faces, weights)[idx]
     x = mesh.vertices.copy()
     tnormals = target.face_normals
-    _, face, _, _ = loc.query(x[idx])
+    _, face, _ = loc.closest(x[idx])
     for _ in range(int(iterations)):
         d = step * (u @ x)
         if tangential:
             nrm = tnormals[face]
             d -= np.einsum("ij,ij->i", d, nrm)[:, None] * nrm
-        _, face, x[idx], _ = loc.query(x[idx] + d)
+        _, face, x[idx] = loc.closest(x[idx] + d)
     return mesh.with_vertices(x)
 
 
@@ -343,7 +343,7 @@ def _flipped_subset(mesh: Mesh, target: Mesh, loc: SurfaceLocator, faces_idx: np
         return faces_idx
     v = mesh.vertices[mesh.faces[faces_idx]]
     n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-    _, face, _, _ = loc.query(v.mean(axis=1))
+    _, face, _ = loc.closest(v.mean(axis=1))
     return faces_idx[np.einsum("ij,ij->i", n, target.face_normals[face]) <= 0.0]
 
 
@@ -635,7 +635,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
     w_all = np.zeros(n)
     for it in range(int(iterations)):
         lam = float(stiff[min(it, len(stiff) - 1)])
-        d_fwd, fface, c, _ = loc.query(x[queried])
+        d_fwd, fface, c = loc.closest(x[queried])
         wf = np.ones(len(queried))
         vn = _vertex_normals(x, faces) if min_cos > -1.0 else None
         if vn is not None:
@@ -708,7 +708,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         act = np.flatnonzero(_dilate_vertices(seed, adj, active_rings))
         extra = np.setdiff1d(act, queried, assume_unique=True)
         if len(extra):  # their correspondences were measured in an earlier round; refresh
-            d_e, f_e, c_e, _ = loc.query(x[extra])
+            d_e, f_e, c_e = loc.closest(x[extra])
             c_all[extra] = c_e
             fresh[extra] = True
             w_e = np.ones(len(extra))
@@ -757,7 +757,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
     info["closest"], info["closest_fresh"] = c_all, fresh
     info["flipped_faces"] = None
     if project:
-        _, _, c, _ = loc.query(x)
+        _, _, c = loc.closest(x)
         out = source.with_vertices(c)
         if smooth > 0:
             out = smooth_on_surface(out, target, iterations=int(smooth), locator=loc)
@@ -859,7 +859,7 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     c = known_c.copy()
     stale = np.flatnonzero(~known)
     if len(stale):
-        c[stale] = loc.query(fit.vertices[stale])[2]
+        c[stale] = loc.closest(fit.vertices[stale])[2]
     info["projected_queries"] = len(stale)
     fit = fit.with_vertices(c)
     # exact flip tests only where a face turned away from the source's normals or is new
