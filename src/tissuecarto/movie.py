@@ -261,12 +261,15 @@ def _step_options(step: Callable, regime: str, options: dict) -> dict:
 
 
 _REGISTER_KINDS = {"affine": (True, True), "similarity": (True, False), "rigid": (False, False)}
+_PREALIGN_TRIM = 0.3  # moebius regime: fraction of worst ICP matches ignored (see _run_regime)
 
 
 def _register_then_wrap(start: Mesh, target: Mesh, keyframe: Mesh, kind: str,
-                        initial: np.ndarray | None, options: dict) -> tuple[Mesh, dict]:
-    """Register ``start`` onto ``target`` (ICP from ``initial``, default the identity), then
-    shrink-wrap the registered mesh onto the target."""
+                        initial: np.ndarray | None, options: dict,
+                        trim: float | None = None) -> tuple[Mesh, dict]:
+    """Register ``start`` onto ``target`` (ICP from ``initial``, default the identity; ``trim``:
+    the fraction of worst matches ignored), then shrink-wrap the registered mesh onto the
+    target."""
     from .propagation import _resolve
     from .registration import register
 
@@ -278,7 +281,7 @@ def _register_then_wrap(start: Mesh, target: Mesh, keyframe: Mesh, kind: str,
                            choose="minimal", point_to_plane=False)
     else:
         T, info = register(start, target, scale=scale, shear=shear, initial=initial,
-                           point_to_plane=False)
+                           point_to_plane=False, trim=trim)
     step, _ = _resolve("shrinkwrap")
     wrapped, extra = step(start.transform(T), target, keyframe=keyframe,
                           **_step_options(step, "shrinkwrap", options))
@@ -305,7 +308,7 @@ def _run_regime(r: str, source: Mesh, target: Mesh, keyframe: Mesh, options: dic
     ICP from the identity since consecutive frames are close), then shrink-wrap.
     ``moebius``: the Moebius map from the keyframe; then, unless ``register == 'none'``, two
     registered alternatives: a transform fitted to its correspondences seeds an ICP of the
-    keyframe onto the target and a shrink-wrap; and an ICP from the inertia prealignment, a
+    keyframe onto the target and a shrink-wrap; and a trimmed ICP from the inertia prealignment, a
     shrink-wrap and a tangential relaxation towards the registered keyframe (the regime's
     ``relax`` option, :func:`_relax`), considered only where its fidelity is within 1.5x
     (+ 0.05 µm) of the Moebius wrap's. Of these the one with the lowest area distortion (p95
@@ -333,10 +336,12 @@ def _run_regime(r: str, source: Mesh, target: Mesh, keyframe: Mesh, options: dic
         # nearly symmetric shape, or a bend, leaves it off the surface)
         from .metrics import fidelity
 
+        # trimmed: the parts that changed shape most (a deep constriction) do not pull the
+        # global transform
         T1, _ = register_fn(keyframe, target, scale=scale, shear=shear, prealign=True,
-                            point_to_plane=False)
+                            point_to_plane=False, trim=_PREALIGN_TRIM)
         alt1, alt1_extra = _register_then_wrap(keyframe, target, keyframe, register, T1,
-                                               options)
+                                               options, trim=_PREALIGN_TRIM)
         alt1, alt1_extra = _relax(alt1, alt1_extra, keyframe, target, options)
         f0 = _fidelity_score(fidelity(wrapped, target).as_dict())
         f2 = _fidelity_score(fidelity(alt1, target).as_dict())
