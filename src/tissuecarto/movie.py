@@ -371,8 +371,10 @@ def _relax(mesh: Mesh, extra: dict, keyframe: Mesh, target: Mesh, options: dict
     from .relax import relax_on_surface
 
     T = np.asarray(extra["registration"]["transform"], dtype=np.float64)
+    # anchor: a mild pull towards the wrap, so the relaxation corrects where the wrap slid
+    # (a deep constriction) without spreading that correction over the whole surface
     relaxed, rep = relax_on_surface(mesh, keyframe.transform(T), target, iterations=2,
-                                    energy=str(kind))
+                                    anchor=0.03, energy=str(kind))
     return relaxed, dict(extra, relax=dict(rep, energy=str(kind)))
 
 
