@@ -421,7 +421,8 @@ def untangle(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None, ri
 
 def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None = None,
           max_rounds: int = 4, locator: SurfaceLocator | None = None,
-          reject_flipped: bool = True) -> tuple[Mesh, np.ndarray]:
+          reject_flipped: bool = True, _rejected: list | None = None
+          ) -> tuple[Mesh, np.ndarray]:
     """Make a mesh lying on ``target`` cover it: insert vertices where it misses the target.
 
     Target vertices farther than ``threshold`` (µm) from the mesh are the misses. Each round,
@@ -508,12 +509,107 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
             if len(bad):
                 good = np.ones(p, dtype=bool)
                 good[(bad - m0) % p] = False
+                if _rejected is not None:  # (target vertex, distance) of the rejected misses
+                    _rejected.append((pick[~good], dist[pick[~good]]))
                 pick = pick[good]
                 if len(pick) == 0:
                     break
                 trial = insert_vertices(out, face[pick], bary[pick], positions=tv[pick])
         out = trial
     return out, np.arange(n0, out.n_vertices)
+
+
+def _climb(mesh: Mesh, target: Mesh, tloc: SurfaceLocator, misses: np.ndarray,
+           threshold: float, stop: float, reach: float = 6.0, max_steps: int = 16) -> Mesh:
+    """Reach thin spikes or slivers of the target that :func:`cover` could not insert a vertex
+    at without folding: one vertex at a time, the nearest miss of the spike (within ``reach``
+    µm of the worst) that some face split leaves unfolded is inserted, so the spike is climbed
+    from its foot to its tip.
+
+    Candidate hosts of a miss are the face of the mesh closest to it and every face sharing a
+    vertex with that face (1-to-3 split, the new vertex on the target vertex, see
+    :func:`tissuecarto.remesh.insert_vertices`); a host is valid when none of its three new
+    faces is flipped against the target (see :func:`flipped_faces`). Stops when the worst miss
+    near ``misses`` is within ``stop`` µm, or no miss has a valid host.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        On the target surface.
+    target : Mesh
+    tloc : SurfaceLocator
+        Of ``target``.
+    misses : (k,) int64
+        Target vertices left uncovered (the spikes' tips).
+    threshold, stop : float
+        Distances (µm): a miss is a target vertex farther than ``threshold`` from the mesh.
+    reach : float
+        Radius (µm) around the misses that is searched and covered.
+    max_steps : int
+        At most this many insertions.
+
+    Returns
+    -------
+    Mesh
+        Old vertices and UV vertices first, unchanged.
+    """
+    from scipy.spatial import cKDTree
+
+    from .geometry import barycentric_coordinates
+    from .remesh import insert_vertices
+
+    tv = target.vertices
+    nb = cKDTree(tv).query_ball_point(tv[misses], reach)
+    region = np.unique(np.concatenate([np.asarray(x, dtype=np.int64) for x in nb]))
+    out = mesh
+    # faces near the region (every closest face of a region point is among them; updated as
+    # faces are split, see insert_vertices: split faces removed, three new ones appended)
+    span = float(np.linalg.norm(np.ptp(tv[region], axis=0))) + 2.0 * reach
+    centre = tv[region].mean(axis=0)
+    close = np.linalg.norm(out.vertices - centre, axis=1) < span
+    local = close[out.faces].any(axis=1)
+    for _ in range(int(max_steps)):
+        lf = np.flatnonzero(local)
+        d_l, f_l, _, _ = SurfaceLocator(out.vertices, out.faces[lf]).query(tv[region])
+        dist, face = d_l, lf[f_l]
+        if dist.max() <= stop:
+            break
+        worst = tv[region[np.argmax(dist)]]
+        sel = np.flatnonzero((dist > threshold) &
+                             (np.linalg.norm(tv[region] - worst, axis=1) < reach))
+        sel = sel[np.argsort(dist[sel], kind="stable")]  # nearest first: climb from the foot
+        tips, host = region[sel], face[sel]
+        # candidate hosts: faces sharing a vertex with each tip's closest face
+        n, m = out.n_vertices, out.n_faces
+        inc = sp.csr_matrix((np.ones(3 * len(lf)), (out.faces[lf].T.ravel(), np.tile(lf, 3))),
+                            shape=(n, m))
+        corners = out.faces[host]
+        pick = sp.csr_matrix((np.ones(3 * len(sel)), (np.repeat(np.arange(len(sel)), 3),
+                                                        corners.ravel())), shape=(len(sel), n))
+        pairs = (pick @ inc).tocoo()
+        ti, g = pairs.row.astype(np.int64), pairs.col.astype(np.int64)
+        order = np.lexsort((g, g != host[ti], ti))  # per tip: its closest face first
+        ti, g = ti[order], g[order]
+        tri = out.vertices[out.faces[g]]
+        p = tv[tips[ti]]
+        b = barycentric_coordinates(p, tri[:, 0], tri[:, 1], tri[:, 2])
+        b = np.maximum(b, 0.05)
+        b /= b.sum(axis=1, keepdims=True)
+        # the three new faces (a, b, p), (b, c, p), (c, a, p) of each candidate
+        ok = np.ones(len(g), dtype=bool)
+        for k in range(3):
+            u, v = tri[:, k], tri[:, (k + 1) % 3]
+            nrm = np.cross(v - u, p - u)
+            _, tf, _ = tloc.closest((u + v + p) / 3.0)
+            ok &= np.einsum("ij,ij->i", nrm, target.face_normals[tf]) > 0.0
+        if not ok.any():
+            break
+        c = np.flatnonzero(ok)[0]  # the nearest tip with a valid host, its first valid host
+        out = insert_vertices(out, g[[c]], b[[c]], positions=p[[c]])
+        keep = np.ones(len(local), dtype=bool)
+        keep[g[c]] = False
+        local = np.concatenate([local[keep], np.ones(3, dtype=bool)])
+    return out
 
 
 def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
@@ -768,7 +864,8 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
 def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
                     max_edge: float | None = None, refine_rounds: int = 2,
                     cover_threshold: float | None = 0.3, cover_rounds: int = 1,
-                    register: bool = False, quality: bool = False, **options
+                    register: bool = False, quality: bool = False, climb_above: float = 1.0,
+                    **options
                     ) -> tuple[Mesh, dict]:
     """Propagation step of method ``"shrinkwrap"``: fit ``source`` (the previous frame's wrap)
     onto ``target``.
@@ -797,6 +894,10 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         See :func:`cover`; ``None`` skips the insertion.
     cover_rounds : int
         Rounds of :func:`cover`.
+    climb_above : float
+        Misses farther than this (µm) that :func:`cover` could not take without folding (the
+        tips of spikes or slivers thinner than the mesh) are reached by inserting vertices
+        from the spike's foot up, one at a time, each placed where no triangle folds.
     register : bool
         Rigidly register ``source`` onto ``target`` first (point-to-plane ICP from the identity,
         :func:`tissuecarto.registration.register`); consecutive frames of a movie rarely need it.
@@ -883,13 +984,31 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
             flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
             fit, left = untangle(fit, target, loc, rings=3, max_rounds=8, flipped=flips,
                                  adjacency=adj)
+            rejected: list = []
             fit, more = cover(fit, target, threshold=cover_threshold, max_rounds=1,
-                              locator=loc, reject_flipped=True)
+                              locator=loc, reject_flipped=True, _rejected=rejected)
             inserted = np.concatenate([inserted, more])
+            tips = np.concatenate([r[0][r[1] > climb_above] for r in rejected]) \
+                if rejected else np.zeros(0, dtype=np.int64)
+            if len(tips):
+                # thin spikes whose tips could not take a vertex: climb them
+                n_before = fit.n_vertices
+                fit = _climb(fit, target, loc, tips, cover_threshold, 2.0 * cover_threshold)
+                inserted = np.concatenate([inserted, np.arange(n_before, fit.n_vertices)])
+                info["climbed_vertices"] = fit.n_vertices - n_before
         info["inserted_vertices"] = len(inserted)
     else:
         flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
         fit, left = untangle(fit, target, loc, flipped=flips)
+    if left:
+        # folds left among tiny triangles (e.g. a climbed spike that flattened out again):
+        # Delaunay edge flips (never across a seam, UVs unchanged), then untangle again
+        from .remesh import make_delaunay
+
+        fit = make_delaunay(fit)
+        flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
+        fit, left = untangle(fit, target, loc, flipped=flips, rings=3, max_rounds=8)
+        info["delaunay_cleanup"] = True
     info["flipped_faces"] = left
     if quality:
         from .metrics import triangle_min_angles
