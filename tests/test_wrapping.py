@@ -124,6 +124,29 @@ def test_cover_inserts_vertices_at_missed_spikes(sphere):
     np.testing.assert_array_equal(covered.vertices[: w.n_vertices], w.vertices)
 
 
+def test_climb_reaches_a_thin_spike_without_folding(sphere):
+    from tissuecarto.wrapping import _climb
+
+    # a needle 10 µm tall on a fine sphere; the coarse wrap bridges over it
+    t = icosphere(20.0, 5)
+    v = t.vertices.copy()
+    top = int(np.argmax(v[:, 2]))
+    v[top] *= 1.5
+    target = t.with_vertices(v)
+    tloc = SurfaceLocator(target.vertices, target.faces)
+    w = shrinkwrap(sphere, target, smooth_target=0, warn=False)
+    wv = w.vertices.copy()
+    wv[np.argmax(wv[:, 2])] *= 0.95
+    w = w.with_vertices(tloc.query(wv)[2])
+    assert fidelity(w, target).target_to_wrapped.max > 5.0
+    climbed = _climb(w, target, tloc, np.array([top]), threshold=0.3, stop=0.6)
+    fid = fidelity(climbed, target)
+    assert fid.target_to_wrapped.max <= 0.6 and fid.wrapped_to_target.max < 1e-9
+    assert not flipped_faces(climbed, target).any()
+    np.testing.assert_array_equal(climbed.vertices[: w.n_vertices], w.vertices)
+    np.testing.assert_array_equal(climbed.uv[: len(w.uv)], w.uv)
+
+
 def test_bad_input_names_the_mesh(sphere):
     bad = sphere.with_vertices(np.where(np.arange(sphere.n_vertices)[:, None] == 3, np.nan,
                                         sphere.vertices)).replace(name="frame_7")
