@@ -11,10 +11,11 @@ keyframes carry a UV map, every mesh overlaps its volume, channels exist), then
    nearest keyframe at or before it (frames before the first keyframe: the first), with
    ``"backward"`` the nearest at or after it. Chained regimes (rigid, shrinkwrap) start from the
    neighbouring frame's result on the way from the keyframe, the others (fixed, moebius) from
-   the keyframe itself, which makes them independent and parallel (``moebius`` also tries
-   registering the keyframe and relaxing it along the surface, see :func:`_run_regime`; the
-   option ``relax = "membrane" | "arap" | "none"`` under ``[wrapping.options.moebius]``
-   chooses that relaxation). ``auto`` tries
+   the keyframe itself, which makes them independent and parallel (``shrinkwrap`` relaxes
+   its wrap along the surface towards the previous frame's, ``moebius`` also tries
+   registering the keyframe and relaxing it towards it, see :func:`_run_regime`; the option
+   ``relax = "membrane" | "arap" | "none"`` under ``[wrapping.options.shrinkwrap]`` or
+   ``[wrapping.options.moebius]`` chooses that relaxation). ``auto`` tries
    ``fixed, rigid, shrinkwrap, moebius`` in that order and keeps the first whose fidelity
    (p95 distance in µm, both ways) is within ``fidelity_threshold``, else the best one;
 2. **projects** each frame's volume onto its wrapped mesh (independent, parallel: local worker
@@ -305,7 +306,9 @@ def _run_regime(r: str, source: Mesh, target: Mesh, keyframe: Mesh, options: dic
     """One regime on one frame, with the movie's registration around it.
 
     ``shrinkwrap``: register the previous frame's result onto the target (``register`` kind,
-    ICP from the identity since consecutive frames are close), then shrink-wrap.
+    ICP from the identity since consecutive frames are close), shrink-wrap, then relax
+    tangentially towards the registered previous result (the regime's ``relax`` option,
+    :func:`_relax`).
     ``moebius``: the Moebius map from the keyframe; then, unless ``register == 'none'``, two
     registered alternatives: a transform fitted to its correspondences seeds an ICP of the
     keyframe onto the target and a shrink-wrap; and a trimmed ICP from the inertia prealignment, a
@@ -318,7 +321,8 @@ def _run_regime(r: str, source: Mesh, target: Mesh, keyframe: Mesh, options: dic
     from .propagation import _resolve
 
     if r == "shrinkwrap" and register != "none":
-        return _register_then_wrap(source, target, keyframe, register, None, options)
+        wrapped, extra = _register_then_wrap(source, target, keyframe, register, None, options)
+        return _relax(wrapped, extra, source, keyframe, target, options, "shrinkwrap")
     step, _ = _resolve(r)
     src = source if _CHAINED[r] else keyframe
     wrapped, extra = step(src, target, keyframe=keyframe, **_step_options(step, r, options))
@@ -342,7 +346,8 @@ def _run_regime(r: str, source: Mesh, target: Mesh, keyframe: Mesh, options: dic
                             point_to_plane=False, trim=_PREALIGN_TRIM)
         alt1, alt1_extra = _register_then_wrap(keyframe, target, keyframe, register, T1,
                                                options, trim=_PREALIGN_TRIM)
-        alt1, alt1_extra = _relax(alt1, alt1_extra, keyframe, target, options)
+        alt1, alt1_extra = _relax(alt1, alt1_extra, keyframe, keyframe, target, options,
+                                  "moebius")
         f0 = _fidelity_score(fidelity(wrapped, target).as_dict())
         f2 = _fidelity_score(fidelity(alt1, target).as_dict())
         d0, d1 = _distortion_p95(wrapped, keyframe), _distortion_p95(alt, keyframe)
@@ -359,22 +364,28 @@ def _run_regime(r: str, source: Mesh, target: Mesh, keyframe: Mesh, options: dic
     return wrapped, extra
 
 
-def _relax(mesh: Mesh, extra: dict, keyframe: Mesh, target: Mesh, options: dict
-           ) -> tuple[Mesh, dict]:
-    """Tangential relaxation of a registered-then-wrapped keyframe (``moebius`` regime):
-    :func:`tissuecarto.relax.relax_on_surface` with the registered keyframe as rest shape, so
-    the distortion is minimized relative to the keyframe (frames stay independent). The
-    ``relax`` option of the regime: ``'membrane'`` (default), ``'arap'`` or ``'none'``."""
-    kind = options.get("moebius", {}).get("relax", "membrane")
-    if kind in (None, "none", False) or mesh.faces.shape != keyframe.faces.shape:
+_RELAX_ANCHOR = 0.03
+
+
+def _relax(mesh: Mesh, extra: dict, start: Mesh, keyframe: Mesh, target: Mesh, options: dict,
+           regime: str) -> tuple[Mesh, dict]:
+    """Tangential relaxation of a registered-then-wrapped mesh:
+    :func:`tissuecarto.relax.relax_on_surface` with the registered ``start`` as rest shape
+    (``moebius``: the keyframe, so the distortion is minimized relative to the keyframe and
+    frames stay independent; ``shrinkwrap``: the previous frame's wrap), which undoes part of
+    the tangential sliding of closest-point fitting. The ``relax`` option of the regime:
+    ``'membrane'`` (default), ``'arap'`` or ``'none'``."""
+    kind = options.get(regime, {}).get("relax", "membrane")
+    if kind in (None, "none", False) or mesh.faces.shape != keyframe.faces.shape \
+            or mesh.faces.shape != start.faces.shape or "registration" not in extra:
         return mesh, extra
     from .relax import relax_on_surface
 
     T = np.asarray(extra["registration"]["transform"], dtype=np.float64)
-    # anchor: a mild pull towards the wrap, so the relaxation corrects where the wrap slid
-    # (a deep constriction) without spreading that correction over the whole surface
-    relaxed, rep = relax_on_surface(mesh, keyframe.transform(T), target, iterations=2,
-                                    anchor=0.03, energy=str(kind))
+    # anchor: a pull towards the wrap, so the relaxation corrects where the wrap slid (a
+    # constriction) without spreading that correction over the whole surface
+    relaxed, rep = relax_on_surface(mesh, start.transform(T), target, iterations=2,
+                                    anchor=_RELAX_ANCHOR, energy=str(kind))
     return relaxed, dict(extra, relax=dict(rep, energy=str(kind)))
 
 
