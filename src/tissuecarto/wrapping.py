@@ -612,6 +612,31 @@ def _climb(mesh: Mesh, target: Mesh, tloc: SurfaceLocator, misses: np.ndarray,
     return out
 
 
+def _local_delaunay(mesh: Mesh, faces_idx: np.ndarray, rings: int = 3) -> Mesh:
+    """:func:`tissuecarto.remesh.make_delaunay` restricted to the faces within ``rings`` vertex
+    rings of some faces: the patch's outline, every vertex and every UV coordinate unchanged.
+    """
+    from .remesh import make_delaunay
+
+    faces_idx = np.asarray(faces_idx, dtype=np.int64)
+    if len(faces_idx) == 0:
+        return mesh
+    adj = _adjacency(mesh.faces, mesh.n_vertices)
+    region = _dilate_vertices(_mask(mesh.faces[faces_idx].ravel(), mesh.n_vertices), adj, rings)
+    sub = np.flatnonzero(region[mesh.faces].all(axis=1))
+    patch = mesh.replace(faces=mesh.faces[sub],
+                         uv_faces=None if mesh.uv is None else mesh.uv_faces[sub])
+    flipped = make_delaunay(patch)
+    faces = mesh.faces.copy()
+    faces[sub] = flipped.faces
+    kw = {"faces": faces}
+    if mesh.uv is not None:
+        uv_faces = mesh.uv_faces.copy()
+        uv_faces[sub] = flipped.uv_faces
+        kw["uv_faces"] = uv_faces
+    return mesh.replace(**kw)
+
+
 def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
                 stiffness: float | tuple[float, ...] = (2.0, 1.0, 0.5),
                 coverage: float = 1.0, coverage_threshold: float = 0.0,
@@ -1003,9 +1028,8 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     if left:
         # folds left among tiny triangles (e.g. a climbed spike that flattened out again):
         # Delaunay edge flips (never across a seam, UVs unchanged), then untangle again
-        from .remesh import make_delaunay
-
-        fit = make_delaunay(fit)
+        flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
+        fit = _local_delaunay(fit, flips, rings=3)
         flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
         fit, left = untangle(fit, target, loc, flipped=flips, rings=3, max_rounds=8)
         info["delaunay_cleanup"] = True
