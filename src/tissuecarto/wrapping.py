@@ -17,7 +17,8 @@ The building blocks, from crude to careful:
   e.g. thin slivers of a segmented surface that no smooth fit follows.
 - :func:`shrinkwrap_step` is the propagation step of method ``"shrinkwrap"`` in
   :func:`tissuecarto.propagation.propagate`: fit, subdivide edges that got stretched (the
-  keyframe's UV coordinates unchanged, new ones interpolated), project, untangle, cover.
+  keyframe's UV coordinates unchanged, new ones interpolated), project, untangle, cover; thin
+  spikes whose tips cannot take a vertex without folding are climbed from their foot.
 
 ``shrinkwrap``, ``smooth_on_surface`` and ``fit_surface`` keep the source's connectivity;
 ``cover``, ``untangle`` never change it either except by appending vertices (``cover``), and
@@ -902,6 +903,9 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     3. Projection onto the target and local untangling of flipped triangles.
     4. Target vertices still farther than ``cover_threshold`` from the wrap get a wrap vertex
        inserted at them (:func:`cover`), then untangling again with those vertices fixed.
+    5. Tips of thin spikes that no insertion could reach without folding (misses beyond
+       ``climb_above``) are climbed from the spike's foot, one unfolded insertion at a time;
+       folds left among tiny triangles get local Delaunay edge flips and another untangle.
 
     Parameters
     ----------
