@@ -347,6 +347,18 @@ def _ome_tiff_voxel_size(xml: str, path):
     return _check_triple(out, "voxel_size", True)
 
 
+def _default_dataset(names: list[str], path: Path, what: str, prefer: str | None = None) -> str:
+    """The dataset to read when none is named: ``prefer`` if present (ilastik's
+    ``exported_data``), else the only one; several give an error listing them."""
+    if prefer is not None and prefer in names:
+        return prefer
+    if len(names) == 1:
+        return names[0]
+    raise VolumeFormatError(
+        f"{path}: holds {len(names)} {what} ({', '.join(names[:8])}); choose one with "
+        f"dataset=NAME (--dataset)")
+
+
 def _read_hdf5(path: Path, dataset):
     import h5py
 
@@ -354,14 +366,7 @@ def _read_hdf5(path: Path, dataset):
         names: list[str] = []
         f.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
         if dataset is None:
-            if "exported_data" in names:
-                dataset = "exported_data"
-            elif len(names) == 1:
-                dataset = names[0]
-            else:
-                raise VolumeFormatError(
-                    f"{path}: holds {len(names)} datasets ({', '.join(names[:8])}); choose one "
-                    f"with dataset=NAME (--dataset)")
+            dataset = _default_dataset(names, path, "datasets", prefer="exported_data")
         if dataset not in f or not isinstance(f[dataset], h5py.Dataset):
             raise VolumeFormatError(
                 f"{path}: no dataset {dataset!r} (datasets: {', '.join(names[:8])})")
@@ -435,13 +440,7 @@ def _read_zarr(path: Path, dataset):
                     if len(out) == 3:
                         vs = tuple(out)
         if dataset is None:
-            arrays = [k for k, _ in node.arrays()]
-            if len(arrays) == 1:
-                dataset = arrays[0]
-            else:
-                raise VolumeFormatError(
-                    f"{path}: Zarr group holds {len(arrays)} arrays ({', '.join(arrays[:8])}); "
-                    f"choose one with dataset=PATH (--dataset)")
+            dataset = _default_dataset([k for k, _ in node.arrays()], path, "Zarr arrays")
         try:
             arr = node[dataset]
         except KeyError as exc:
