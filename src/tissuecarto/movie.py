@@ -65,6 +65,7 @@ import numpy as np
 
 from .config import AUTO_ORDER, MovieConfig, load_config
 from .errors import ConfigError, TissuecartoError
+from .geometry import SurfaceLocator
 from .io import read_mesh, write_mesh
 from .io.atomic import atomic_path, atomic_write_text
 from .mesh import Mesh
@@ -262,7 +263,46 @@ def _step_options(step: Callable, regime: str, options: dict) -> dict:
 
 
 _REGISTER_KINDS = {"affine": (True, True), "similarity": (True, False), "rigid": (False, False)}
-_PREALIGN_TRIM = 0.3  # moebius regime: fraction of worst ICP matches ignored (see _run_regime)
+# moebius regime: fractions of worst ICP matches ignored, tried in turn (see _run_regime)
+_PREALIGN_TRIMS = (0.2, 0.3, 0.4)
+_SCORE_KEEP = 0.7  # the fraction of closest distances that scores a trimmed registration
+
+
+def _trimmed_score(mesh: Mesh, target: Mesh, locator: SurfaceLocator,
+                   keep: float = _SCORE_KEEP) -> float:
+    """Symmetric trimmed distance (µm): the mean of the smallest ``keep`` fraction of the
+    mesh->target distances plus the same for target->mesh. The parts that changed shape most
+    (a deep constriction) are left out both ways, so it compares registrations made with
+    different trims on an equal footing."""
+    d1 = np.sort(locator.distance(mesh.vertices))
+    d2 = np.sort(SurfaceLocator(mesh.vertices, mesh.faces).distance(target.vertices))
+    return float(d1[:max(int(keep * len(d1)), 1)].mean() + d2[:max(int(keep * len(d2)), 1)].mean())
+
+
+def _trimmed_registration(keyframe: Mesh, target: Mesh, scale: bool, shear: bool
+                          ) -> tuple[np.ndarray, float]:
+    """Trimmed ICP of the keyframe onto the target from the inertia prealignment, for each trim
+    of ``_PREALIGN_TRIMS``; the transform with the lowest :func:`_trimmed_score` is kept (a
+    trim that suits the frame's change of shape, and a guard against an ICP that ends in a
+    wrong local minimum, e.g. turned about the long axis of a nearly symmetric shape).
+
+    Returns
+    -------
+    T : (4, 4) float64
+    trim : float
+        The trim that produced it.
+    """
+    from .registration import register as register_fn
+
+    locator = SurfaceLocator(target.vertices, target.faces)
+    best = None
+    for trim in _PREALIGN_TRIMS:
+        T, _ = register_fn(keyframe, target, scale=scale, shear=shear, prealign=True,
+                           point_to_plane=False, trim=trim)
+        score = _trimmed_score(keyframe.transform(T), target, locator)
+        if best is None or score < best[0]:
+            best = (score, np.asarray(T, dtype=np.float64), float(trim))
+    return best[1], best[2]
 
 
 def _register_then_wrap(start: Mesh, target: Mesh, keyframe: Mesh, kind: str,
@@ -328,7 +368,6 @@ def _run_regime(r: str, source: Mesh, target: Mesh, keyframe: Mesh, options: dic
     wrapped, extra = step(src, target, keyframe=keyframe, **_step_options(step, r, options))
     if r == "moebius" and register != "none" and wrapped.n_vertices == keyframe.n_vertices:
         from .registration import procrustes
-        from .registration import register as register_fn
 
         scale, shear = _REGISTER_KINDS[register]
         T0 = procrustes(keyframe.vertices, wrapped.vertices, scale=scale, shear=shear)
@@ -342,10 +381,9 @@ def _run_regime(r: str, source: Mesh, target: Mesh, keyframe: Mesh, options: dic
 
         # trimmed: the parts that changed shape most (a deep constriction) do not pull the
         # global transform
-        T1, _ = register_fn(keyframe, target, scale=scale, shear=shear, prealign=True,
-                            point_to_plane=False, trim=_PREALIGN_TRIM)
+        T1, trim1 = _trimmed_registration(keyframe, target, scale, shear)
         alt1, alt1_extra = _register_then_wrap(keyframe, target, keyframe, register, T1,
-                                               options, trim=_PREALIGN_TRIM)
+                                               options, trim=trim1)
         alt1, alt1_extra = _relax(alt1, alt1_extra, keyframe, keyframe, target, options,
                                   "moebius")
         f0 = _fidelity_score(fidelity(wrapped, target).as_dict())
