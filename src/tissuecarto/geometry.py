@@ -44,10 +44,11 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) unit vertex normals: area-weighted sum of adjacent face normals."""
     a, b, c = _tri(vertices, faces)
     n = np.cross(b - a, c - a)  # length = 2 * area, so the sum is area weighted
-    out = np.zeros((len(vertices), 3))
-    f = np.asarray(faces, dtype=np.int64)
-    for k in range(3):
-        np.add.at(out, f[:, k], n)
+    nv = len(vertices)
+    idx = np.asarray(faces, dtype=np.int64).T.ravel()  # corner 0 of every face, then 1, 2
+    out = np.empty((nv, 3))
+    for j in range(3):  # the same sums, in the same order, as np.add.at over the corners
+        out[:, j] = np.bincount(idx, weights=np.tile(n[:, j], 3), minlength=nv)
     ln = np.linalg.norm(out, axis=1, keepdims=True)
     return np.divide(out, ln, out=np.zeros_like(out), where=ln > 0)
 

@@ -320,6 +320,17 @@ def _longest_side_closure(split: np.ndarray, face_edges: np.ndarray, length: np.
     return split
 
 
+def _any_side_longer(vertices: np.ndarray, faces: np.ndarray, max_edge: float) -> bool:
+    """Whether some face side is longer than ``max_edge`` (one gather per corner)."""
+    corners = [vertices[faces[:, k]] for k in range(3)]
+    lim = max_edge * max_edge
+    for k in range(3):
+        d = corners[(k + 1) % 3] - corners[k]
+        if np.any(np.einsum("ij,ij->i", d, d) > lim):
+            return True
+    return False
+
+
 def subdivide_adaptive(mesh: Mesh, max_edge: float, max_passes: int = 8,
                        project=None) -> Mesh:
     """Split edges longer than ``max_edge`` (µm) at their midpoints until none is left.
@@ -347,8 +358,7 @@ def subdivide_adaptive(mesh: Mesh, max_edge: float, max_passes: int = 8,
         raise ValueError(f"max_edge must be positive, got {max_edge}")
     out = mesh
     for _ in range(int(max_passes)):
-        side = out.vertices[np.roll(out.faces, -1, axis=1)] - out.vertices[out.faces]
-        if not np.any(np.einsum("ijk,ijk->ij", side, side) > max_edge * max_edge):
+        if not _any_side_longer(out.vertices, out.faces, max_edge):
             break
         edges, fe = _face_edges(out.faces, out.n_vertices)
         length = np.linalg.norm(out.vertices[edges[:, 0]] - out.vertices[edges[:, 1]], axis=1)

@@ -74,8 +74,26 @@ def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) area-weighted unit vertex normals (bincount instead of ``np.add.at``)."""
+    return _vertex_normals_of(vertices, faces, len(vertices))
+
+
+def _update_vertex_normals(normals: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                           moved: np.ndarray) -> np.ndarray:
+    """:func:`_vertex_normals` after the vertices ``moved`` (bool (n,)) changed: only the
+    normals of the vertices of faces touching them are recomputed, from all their faces in the
+    same order as the full computation (so the values are bitwise the same)."""
+    hit = moved[faces].any(axis=1)
+    ring = np.zeros(len(vertices), dtype=bool)
+    ring[faces[hit].ravel()] = True  # vertices whose normal changed
+    sub = faces[ring[faces].any(axis=1)]  # every face of those vertices, in the original order
+    fresh = _vertex_normals_of(vertices, sub, len(vertices))
+    out = normals.copy()
+    out[ring] = fresh[ring]
+    return out
+
+
+def _vertex_normals_of(vertices: np.ndarray, faces: np.ndarray, n: int) -> np.ndarray:
     fn = _face_cross(vertices, faces)
-    n = len(vertices)
     idx = faces.T.ravel()
     out = np.empty((n, 3))
     for k in range(3):
@@ -143,6 +161,33 @@ def _spd_solve(a: sp.spmatrix, rhs: np.ndarray) -> np.ndarray:
 
     lu = sla.splu(a, permc_spec="MMD_AT_PLUS_A")
     return lu.solve(rhs)
+
+
+def _active_system(act: np.ndarray, n: int, w_all: np.ndarray, c_all: np.ndarray, w: float,
+                   cov_diag: np.ndarray | None, cov_rhs: np.ndarray | None, lam: float,
+                   k: sp.csr_matrix, x: np.ndarray, y: np.ndarray):
+    """Rows and columns ``act`` of the fitting system of :func:`fit_surface` (data weights
+    ``w_all`` toward ``c_all``, coverage ``w * cov_diag`` toward ``cov_rhs``, membrane ``lam * k``
+    on the displacement from ``y``), the other vertices fixed at ``x`` and moved to the
+    right-hand side. Formed from the active rows only; the entries are those of the full
+    system's (same sums in the same order)."""
+    full = len(act) == n
+    d0 = w_all[act]
+    rhs = w_all[act, None] * c_all[act]
+    if cov_diag is not None:
+        d0 = d0 + w * cov_diag[act]
+        rhs = rhs + w * cov_rhs[act]
+    if not lam > 0:
+        return sp.diags(d0).tocsr(), rhs
+    k_act = k if full else k[act]
+    rhs = rhs + lam * (k_act @ y)
+    lk = lam * k_act
+    if full:
+        return (sp.diags(d0) + lk).tocsr(), rhs
+    xf = x.copy()
+    xf[act] = 0.0  # only the fixed neighbours couple
+    rhs = rhs - lk @ xf
+    return (sp.diags(d0) + lk[:, act]).tocsr(), rhs
 
 
 def _pcg_correction(a: sp.csr_matrix, rhs: np.ndarray, x: np.ndarray, rtol: float = 1e-3,
@@ -473,7 +518,7 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
         bary = np.zeros((len(tv), 3))
         vn = _vertex_normals(out.vertices, out.faces)
         tree = cKDTree(out.vertices, balanced_tree=False, compact_nodes=False)
-        dnear, near = tree.query(tv)
+        dnear, near = tree.query(tv, workers=-1)
         off = np.abs(np.einsum("ij,ij->i", tv - out.vertices[near], vn[near]))
         side = out.vertices[out.faces[:, 1]] - out.vertices[out.faces[:, 0]]
         mean_edge = float(np.linalg.norm(side, axis=1).mean())
@@ -645,7 +690,8 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
                 coverage_mode: str = "vertex", active=None,
                 incremental: bool = True, min_cos: float = 0.0,
                 project: bool = True, smooth: int = 0,
-                locator: SurfaceLocator | None = None, return_info: bool = False):
+                locator: SurfaceLocator | None = None, return_info: bool = False,
+                adjacency: sp.csr_matrix | None = None, _scratch: dict | None = None):
     """Non-rigid fit of ``source`` onto ``target`` that lands on it *and* covers it.
 
     Each round solves the sparse least-squares problem (three coordinates, one Cholesky
@@ -716,6 +762,8 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         A prebuilt closest-point structure of ``target``.
     return_info : bool
         Also return a dict: per-round distances (µm) and ``flipped_faces`` left.
+    adjacency : (n, n) scipy.sparse.csr_matrix, optional
+        The 0/1 vertex adjacency of ``source`` when already built.
 
     Returns
     -------
@@ -734,7 +782,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         raise ValueError("stiffness and coverage must be non-negative")
     if coverage_mode not in ("vertex", "surface"):
         raise ValueError(f"coverage_mode must be 'vertex' or 'surface', got {coverage_mode!r}")
-    adj = _adjacency(faces, n)
+    adj = _adjacency(faces, n) if adjacency is None else adjacency
     deg = np.diff(adj.indptr).astype(np.float64)
     k = (sp.diags(deg) - adj).tocsr()  # membrane (graph) Laplacian
     tv = target.vertices
@@ -755,11 +803,18 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
     c_all = np.zeros((n, 3))
     fresh = np.zeros(n, dtype=bool)  # c_all[i] is the closest point of the current x[i]
     w_all = np.zeros(n)
+    vn_x = None  # vertex normals of the current x, updated where the last round moved it
+    moved = None
     for it in range(int(iterations)):
         lam = float(stiff[min(it, len(stiff) - 1)])
         d_fwd, fface, c = loc.closest(x[queried])
         wf = np.ones(len(queried))
-        vn = _vertex_normals(x, faces) if min_cos > -1.0 else None
+        if min_cos > -1.0 or (coverage > 0 and coverage_mode == "vertex"):
+            vn_x = _vertex_normals(x, faces) if vn_x is None or len(moved) > n // 4 else \
+                _update_vertex_normals(vn_x, x, faces, _mask(moved, n))
+            if it == 0 and _scratch is not None:
+                _scratch["source_normals"] = vn_x
+        vn = vn_x if min_cos > -1.0 else None
         if vn is not None:
             cos = np.einsum("ij,ij->i", vn[queried], target.face_normals[fface])
             wf[(cos <= min_cos) & (d_fwd > 1e-9)] = 0.0
@@ -776,10 +831,10 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
             # normal (the point-to-tangent-plane distance) measures and pulls
             from scipy.spatial import cKDTree
 
-            if vn is None:
-                vn = _vertex_normals(x, faces)
+            vn = vn_x
             tp = tv[pts]
-            _, near = cKDTree(x, balanced_tree=False, compact_nodes=False).query(tp)
+            _, near = cKDTree(x, balanced_tree=False, compact_nodes=False).query(
+                tp, workers=-1)
             prev_near[pts] = near
             off = np.einsum("ij,ij->i", tp - x[near], vn[near])
             ok = np.abs(off) > coverage_threshold
@@ -839,32 +894,34 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
                 w_e[(cos <= min_cos) & (d_e > 1e-9)] = 0.0
             w_all[extra] = w_e
         rnd["active"] = len(act)
-        a_mat = sp.diags(w_all)
-        rhs = w_all[:, None] * c_all
         w = coverage * ratio
-        if cov_diag is not None:
-            a_mat = a_mat + sp.diags(w * cov_diag)
-            rhs = rhs + w * cov_rhs
-        if bm is not None:
-            a_mat = a_mat + w * (bm.T @ bm)
-            rhs = rhs + w * (bm.T @ tsel)
-        if lam > 0:
-            a_mat = a_mat + lam * k
-            rhs = rhs + lam * (k @ (x if incremental else x0))
-        a_mat = a_mat.tocsr()
-        if len(act) < n:
-            # restrict to the active vertices, the others fixed
-            fixed = np.ones(n, dtype=bool)
-            fixed[act] = False
-            a_act = a_mat[act]
-            rhs_a = rhs[act] - a_act[:, fixed] @ x[fixed]
-            a_aa = a_act[:, act]
+        if bm is None:
+            # the rows of the active vertices only (the others are fixed): diagonal data and
+            # coverage terms plus the membrane rows; same entries as the full system's rows
+            a_aa, rhs_a = _active_system(act, n, w_all, c_all, w, cov_diag,
+                                         None if cov_diag is None else cov_rhs, lam, k,
+                                         x, x if incremental else x0)
         else:
-            a_aa, rhs_a = a_mat, rhs
+            a_mat = sp.diags(w_all) + w * (bm.T @ bm)
+            rhs = w_all[:, None] * c_all + w * (bm.T @ tsel)
+            if lam > 0:
+                a_mat = a_mat + lam * k
+                rhs = rhs + lam * (k @ (x if incremental else x0))
+            a_mat = a_mat.tocsr()
+            if len(act) < n:
+                # restrict to the active vertices, the others fixed
+                fixed = np.ones(n, dtype=bool)
+                fixed[act] = False
+                a_act = a_mat[act]
+                rhs_a = rhs[act] - a_act[:, fixed] @ x[fixed]
+                a_aa = a_act[:, act]
+            else:
+                a_aa, rhs_a = a_mat, rhs
         y = _pcg_correction(a_aa, rhs_a, x[act])
         x = x.copy()
         x[act] = _spd_solve(a_aa, rhs_a) if y is None else y
         fresh[act] = False
+        moved = act
         info["rounds"].append(rnd)
         queried = act
         if coverage_mode == "vertex":
@@ -959,11 +1016,13 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         transform, _ = rigid_register(source, target, scale=False, prealign=False,
                                       residual=None)
         source = source.transform(transform)
+    scratch: dict = {}
     fit, info = fit_surface(source, target, locator=loc, return_info=True, project=False,
-                            **options)
+                            _scratch=scratch, **options)
     refined = subdivide_adaptive(fit, max_edge) if np.isfinite(max_edge) else fit
     info["refined_vertices"] = refined.n_vertices - fit.n_vertices
     known_c, known = info.pop("closest"), info.pop("closest_fresh")
+    ref_normals = scratch.get("source_normals")  # of source.vertices, from round one
     if refined.n_vertices > fit.n_vertices:
         known_c = np.vstack([known_c, np.zeros((refined.n_vertices - fit.n_vertices, 3))])
         known = np.concatenate([known, np.zeros(refined.n_vertices - fit.n_vertices, bool)])
@@ -976,7 +1035,7 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         adj = _adjacency(refined.faces, refined.n_vertices)
         near = _dilate_vertices(new, adj, 3)
         fit, more = fit_surface(refined, target, locator=loc, return_info=True, project=False,
-                                active=near, **opts)
+                                active=near, adjacency=adj, **opts)
         info["rounds"] += more["rounds"]
         c2, f2 = more.pop("closest"), more.pop("closest_fresh")
         moved = np.any(fit.vertices != refined.vertices, axis=1)
@@ -993,7 +1052,8 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     info["projected_queries"] = len(stale)
     fit = fit.with_vertices(c)
     # exact flip tests only where a face turned away from the source's normals or is new
-    ref_normals = _vertex_normals(source.vertices, source.faces)
+    if ref_normals is None:
+        ref_normals = _vertex_normals(source.vertices, source.faces)
     flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
     fit, _ = untangle(fit, target, loc, flipped=flips, adjacency=adj)
     info["inserted_vertices"] = 0
