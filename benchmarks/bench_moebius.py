@@ -50,7 +50,10 @@ def _row(name, sec, cpu, overlap, fid, flips):
           f"p95 {t2w.p95:5.3f} mean {t2w.mean:5.3f}  w->t max {w2t.max:6.2g}  flipped {flips}")
 
 
-def run_reference(refvenv: Path, src: Path, tgt: Path, source_mesh, target_mesh):
+def run_reference(refvenv: Path, src: Path, tgt: Path, source_mesh, target_mesh,
+                  coords: bool = False):
+    """The reference's wrap of ``src`` onto ``tgt`` (OBJ files): (seconds, cpu, overlap,
+    fidelity, flipped faces), or with ``coords`` the wrapped vertices; None if unavailable."""
     py = refvenv / "bin" / "python"
     if not py.exists():
         print(f"  reference: {py} not found, skipped")
@@ -63,8 +66,10 @@ def run_reference(refvenv: Path, src: Path, tgt: Path, source_mesh, target_mesh)
             print("  reference failed:", res.stderr.strip().splitlines()[-1:])
             return None
         info = json.loads(res.stdout.strip().splitlines()[-1])
-        coords = np.load(out)
-    wrapped = source_mesh.with_vertices(coords)
+        wrapped_vertices = np.load(out)
+    if coords:
+        return wrapped_vertices
+    wrapped = source_mesh.with_vertices(wrapped_vertices)
     fid = fidelity(wrapped, target_mesh)
     flips = int(np.count_nonzero(flipped_faces(wrapped, target_mesh)))
     return info["seconds"], info["cpu"], info["overlap"], fid, flips
