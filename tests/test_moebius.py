@@ -113,8 +113,13 @@ def test_wrap_via_sphere_with_fit_covers_the_target():
     truth = _rotate(Constriction(-10.0, 8.0, 0.5)(Bend(math.radians(90.0) / 90.0)(
         src.vertices, 1.0), 1.0), 11)
     tgt = _remesh(src.with_vertices(truth), 2.5)
-    _, r0 = wrap_via_sphere(src, tgt)
+    w0, r0 = wrap_via_sphere(src, tgt)
     _, r1 = wrap_via_sphere(src, tgt, fit=True)
+    # the case: far from conformal, so beyond the 2 % / 6 % bounds of the milder cases
+    # (benchmarks/bench_moebius_ground_truth.py: even the best Moebius transformation fitted to
+    # the true correspondence leaves 5.3 % / 13.4 %); we measure 6.3 % / 12.6 %
+    mean, mx = _errors(w0, truth, tgt)
+    assert mean <= 0.07 and mx <= 0.14
     assert r1["fitted"] and not r0["fitted"]
     t2w0 = r0["fidelity"]["target_to_wrapped"]
     t2w1 = r1["fidelity"]["target_to_wrapped"]
