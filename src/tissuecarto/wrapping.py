@@ -60,15 +60,24 @@ def _mask(index: np.ndarray, n: int) -> np.ndarray:
     return m
 
 
+def _touching(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) bool: faces with a corner in the vertex mask (``mask[faces].any(axis=1)``)."""
+    return mask[faces[:, 0]] | mask[faces[:, 1]] | mask[faces[:, 2]]
+
+
 def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m, 3) un-normalized face normals (twice the area), component by component."""
-    p0 = vertices[faces[:, 0]]
-    e1 = vertices[faces[:, 1]] - p0
-    e2 = vertices[faces[:, 2]] - p0
+    """(m, 3) un-normalized face normals (twice the area), component by component (gathers of
+    single coordinates, which are faster than gathers of rows)."""
+    vt = np.ascontiguousarray(np.asarray(vertices).T)
+    f0, f1, f2 = faces[:, 0], faces[:, 1], faces[:, 2]
+    x, y, z = vt[0], vt[1], vt[2]
+    x0, y0, z0 = x[f0], y[f0], z[f0]
+    e1x, e1y, e1z = x[f1] - x0, y[f1] - y0, z[f1] - z0
+    e2x, e2y, e2z = x[f2] - x0, y[f2] - y0, z[f2] - z0
     fn = np.empty((len(faces), 3))
-    fn[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
-    fn[:, 1] = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
-    fn[:, 2] = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    fn[:, 0] = e1y * e2z - e1z * e2y
+    fn[:, 1] = e1z * e2x - e1x * e2z
+    fn[:, 2] = e1x * e2y - e1y * e2x
     return fn
 
 
@@ -82,10 +91,10 @@ def _update_vertex_normals(normals: np.ndarray, vertices: np.ndarray, faces: np.
     """:func:`_vertex_normals` after the vertices ``moved`` (bool (n,)) changed: only the
     normals of the vertices of faces touching them are recomputed, from all their faces in the
     same order as the full computation (so the values are bitwise the same)."""
-    hit = moved[faces].any(axis=1)
+    hit = _touching(moved, faces)
     ring = np.zeros(len(vertices), dtype=bool)
     ring[faces[hit].ravel()] = True  # vertices whose normal changed
-    sub = faces[ring[faces].any(axis=1)]  # every face of those vertices, in the original order
+    sub = faces[_touching(ring, faces)]  # every face of those vertices, in the original order
     fresh = _vertex_normals_of(vertices, sub, len(vertices))
     out = normals.copy()
     out[ring] = fresh[ring]
@@ -399,10 +408,13 @@ def _flip_candidates(mesh: Mesh, reference_normals: np.ndarray, min_cos: float =
     face normal far from the mean reference vertex normal of its corners."""
     f = mesh.faces
     nref = len(reference_normals)
-    new = (f >= nref).any(axis=1)
+    new = (f[:, 0] >= nref) | (f[:, 1] >= nref) | (f[:, 2] >= nref)
     fc = np.minimum(f, nref - 1)
-    mean = reference_normals[fc[:, 0]] + reference_normals[fc[:, 1]] + \
-        reference_normals[fc[:, 2]]
+    c0, c1, c2 = fc[:, 0], fc[:, 1], fc[:, 2]
+    rt = np.ascontiguousarray(np.asarray(reference_normals).T)
+    mean = np.empty((len(f), 3))
+    for k in range(3):  # per coordinate: cheaper gathers, the same sums
+        mean[:, k] = rt[k][c0] + rt[k][c1] + rt[k][c2]
     fn = _face_cross(mesh.vertices, f)
     dot = np.einsum("ij,ij->i", fn, mean)
     # cos < min_cos  <=>  dot < min_cos |fn| |mean| (degenerate faces are candidates)
@@ -457,7 +469,7 @@ def untangle(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None, ri
         out = smooth_on_surface(out, target, iterations=iterations, step=step, locator=loc,
                                 active=active, fixed=fixed, adjacency=adj)
         # only faces touching the moved region can have changed
-        touched = np.flatnonzero(active[mesh.faces].any(axis=1))
+        touched = np.flatnonzero(_touching(active, mesh.faces))
         still = np.setdiff1d(flipped, touched)
         flipped = np.union1d(still, _flipped_subset(out, target, loc, touched))
         if len(flipped) == 0:
@@ -526,7 +538,7 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
         if len(cand):
             _, nn = tree.query(tv[cand], k=min(8, out.n_vertices))
             vm = _mask(np.unique(nn), out.n_vertices)
-            sub = np.flatnonzero(vm[out.faces].any(axis=1))
+            sub = np.flatnonzero(_touching(vm, out.faces))
             d_c, f_c, _, b_c = SurfaceLocator(out.vertices, out.faces[sub]).query(tv[cand])
             dist[cand], face[cand], bary[cand] = d_c, sub[f_c], b_c
         far = np.flatnonzero(dist > threshold)
@@ -613,7 +625,7 @@ def _climb(mesh: Mesh, target: Mesh, tloc: SurfaceLocator, misses: np.ndarray,
     span = float(np.linalg.norm(np.ptp(tv[region], axis=0))) + 2.0 * reach
     centre = tv[region].mean(axis=0)
     close = np.linalg.norm(out.vertices - centre, axis=1) < span
-    local = close[out.faces].any(axis=1)
+    local = _touching(close, out.faces)
     for _ in range(int(max_steps)):
         lf = np.flatnonzero(local)
         d_l, f_l, _, _ = SurfaceLocator(out.vertices, out.faces[lf]).query(tv[region])
@@ -856,7 +868,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         elif coverage > 0:
             # closest points on the part of the fit that moved (all of it in round one)
             moving = np.arange(len(faces)) if len(queried) == n else \
-                np.flatnonzero(_mask(queried, n)[faces].any(axis=1))
+                np.flatnonzero(_touching(_mask(queried, n), faces))
             sloc = SurfaceLocator(x, faces[moving])
             dist, sface, _, bary = sloc.query(tv[pts])
             gface = moving[sface]
@@ -928,7 +940,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
             # target vertices whose nearest fitted vertex moved
             pts = np.flatnonzero(_mask(act, n)[prev_near])
         else:
-            touched = _mask(act, n)[faces].any(axis=1)
+            touched = _touching(_mask(act, n), faces)
             pts = np.flatnonzero(touched[prev_face])
         if len(pts) == 0:
             pts = np.arange(len(tv))
