@@ -262,6 +262,7 @@ def _step_options(step: Callable, regime: str, options: dict) -> dict:
     return opts
 
 
+_ICP_TIE = 1.02  # chained ICP: residuals this close fit equally well (see _register_then_wrap)
 _REGISTER_KINDS = {"affine": (True, True), "similarity": (True, False), "rigid": (False, False)}
 # moebius regime: fractions of worst ICP matches ignored, tried in turn (see _run_regime)
 _PREALIGN_TRIMS = (0.2, 0.3, 0.4)
@@ -317,9 +318,17 @@ def _register_then_wrap(start: Mesh, target: Mesh, keyframe: Mesh, kind: str,
     scale, shear = _REGISTER_KINDS[kind]
     # point-to-point ICP: point-to-plane leaves sliding along the surface unconstrained, and
     # that sliding is exactly the drift of the pattern that a movie must avoid
-    if initial is None:  # consecutive frames: the inertia alignment nearest the identity
-        T, info = register(start, target, scale=scale, shear=shear, prealign=True,
-                           choose="minimal", point_to_plane=False)
+    if initial is None:
+        # consecutive frames are close: ICP from the identity, and from the inertia alignment
+        # nearest the identity (a fast turn); the identity's where both fit equally well: about
+        # the long axis of a nearly axisymmetric shape the inertia axes are arbitrary, and the
+        # roll that comes with them is invisible to the surfaces (the pattern turns instead)
+        T, info = register(start, target, scale=scale, shear=shear, initial=np.eye(4),
+                           point_to_plane=False)
+        T2, info2 = register(start, target, scale=scale, shear=shear, prealign=True,
+                             choose="minimal", point_to_plane=False)
+        if info["residual_mean"] > _ICP_TIE * info2["residual_mean"]:
+            T, info = T2, info2
     else:
         T, info = register(start, target, scale=scale, shear=shear, initial=initial,
                            point_to_plane=False, trim=trim)
