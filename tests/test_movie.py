@@ -77,6 +77,10 @@ def test_config_loads_and_resolves_paths(movie_dir):
     ("[projection]\ngird = 512\n", "projection.gird"),
     ("[run]\nworkers = 0\n", "run.workers"),
     ("[[wrapping.stretch]]\ntimes = [1]\nregime = 'moebius'\n", "wrapping.stretch[0]"),
+    ("[wrapping.options.shrinkwrap]\npattern = 'nearest'\n",
+     "wrapping.options.shrinkwrap.pattern"),
+    ("[wrapping.options.shrinkwrap]\npattern_smoothness = 0\n",
+     "wrapping.options.shrinkwrap.pattern_smoothness"),
 ])
 def test_config_errors_name_the_field(movie_dir, extra, field):
     p = _toml(movie_dir, BASE + extra)
@@ -259,3 +263,31 @@ def test_sigint_half_way_then_resume(tmp_path):
         tifffile.imread(proj / f"frame_{t:04d}.tif")
         read_mesh(tmp_path / "out" / "meshes" / f"frame_{t:04d}.obj")
         json.loads((proj / f"frame_{t:04d}.json").read_text())
+
+
+def test_shrinkwrap_aligns_to_the_image_pattern(tmp_path):
+    # the same small movie wrapped with and without the pattern stabilization: the wrap follows
+    # the material (ground truth) better and the spots drift less in the projections
+    from tissuecarto.synthetic import correspondence_error, uv_drift
+
+    figures = {}
+    for pattern in ("previous", "none"):
+        mv = synthetic_movie(shape=ellipsoid((26.0, 15.0, 15.0), subdivisions=4),
+                             deformation="moderate", n_frames=5, n_vertices=600, n_spots=40,
+                             voxel_size=(2.0, 1.5, 1.5), seed=0)
+        toml = write_synthetic_movie(tmp_path / pattern, movie=mv, grid=32)
+        toml.write_text(toml.read_text().replace(
+            "[projection]", f'[wrapping.options.shrinkwrap]\npattern = "{pattern}"\n\n'
+                            "[projection]"))
+        cfg = load_config(toml)
+        res = run_movie(cfg, progress=False, report=False)
+        assert all(("pattern" in f["step"]) == (pattern != "none") for f in res.frames[1:])
+        w = [read_mesh(cfg.output / "meshes" / f"frame_{t:04d}.obj") for t in cfg.times]
+        err = correspondence_error(w, mv)[1:]
+        figures[pattern] = (np.median(err), uv_drift(w, mv, 512, periodic=(True, False)))
+        assert max(f["fidelity"]["wrapped_to_target"]["p95"] for f in res.frames) < 0.3
+    (e1, d1), (e0, d0) = figures["previous"], figures["none"]
+    # measured: correspondence error median 0.22 -> 0.09 µm, drift median 1.36 -> 0.45 px
+    # and max 5.2 -> 2.1 px (grid 512)
+    assert e1 < 0.6 * e0 and d1.median < 0.5 * d0.median and d1.max < 0.6 * d0.max
+    assert d1.median < 0.7 and d1.max < 3.0

@@ -29,6 +29,10 @@ Example (paths are relative to the TOML file's folder)::
     # regime = "moebius"
     # [wrapping.options.shrinkwrap]        # keyword options passed to a regime's step
     # iterations = 3
+    # pattern = "previous"                 # previous | keyframe | none: slide each wrap
+                                           # along the surface until the image matches that
+                                           # frame's (the surfaces alone leave it undetermined)
+    # pattern_smoothness = 16.0            # µm: how smooth that sliding is
 
     [projection]
     grid = 512                             # UV grid steps per side
@@ -392,6 +396,14 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
         if k not in AUTO_ORDER:
             raise ConfigError(f"{origin}wrapping.options.{k}: unknown regime (expected one of "
                               f"{', '.join(AUTO_ORDER)})")
+    pat = opts.get("shrinkwrap", {}).get("pattern", "previous")
+    if pat not in ("previous", "keyframe", "none", False):
+        raise ConfigError(f"{origin}wrapping.options.shrinkwrap.pattern: expected 'previous', "
+                          f"'keyframe' or 'none', got {pat!r}")
+    sm = opts.get("shrinkwrap", {}).get("pattern_smoothness", 16.0)
+    if isinstance(sm, bool) or not isinstance(sm, (int, float)) or not sm > 0:
+        raise ConfigError(f"{origin}wrapping.options.shrinkwrap.pattern_smoothness: expected a "
+                          f"length in µm > 0, got {sm!r}")
     wr.finish()
 
     # ---- projection

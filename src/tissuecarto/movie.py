@@ -15,7 +15,11 @@ keyframes carry a UV map, every mesh overlaps its volume, channels exist), then
    its wrap along the surface towards the previous frame's, ``moebius`` also tries
    registering the keyframe and relaxing it towards it, see :func:`_run_regime`; the option
    ``relax = "membrane" | "arap" | "none"`` under ``[wrapping.options.shrinkwrap]`` or
-   ``[wrapping.options.moebius]`` chooses that relaxation). ``auto`` tries
+   ``[wrapping.options.moebius]`` chooses that relaxation; ``shrinkwrap`` and ``auto``
+   frames are then slid along the surface until the image pattern matches the previous
+   frame's, :func:`tissuecarto.stabilize.align_to_pattern`, options ``pattern = "previous" |
+   "keyframe" | "none"`` and ``pattern_smoothness`` in µm under
+   ``[wrapping.options.shrinkwrap]``). ``auto`` tries
    ``fixed, rigid, shrinkwrap, moebius`` in that order and keeps the first whose fidelity
    (p95 distance in µm, both ways) is within ``fidelity_threshold``, else the best one;
 2. **projects** each frame's volume onto its wrapped mesh (independent, parallel: local worker
@@ -250,7 +254,8 @@ def _step_options(step: Callable, regime: str, options: dict) -> dict:
     import inspect
 
     opts = dict(options.get(regime, {}))
-    opts.pop("relax", None)  # the movie's own option (see _run_regime), not the step's
+    for k in _MOVIE_OPTIONS:  # the movie's own options (see _run_regime), not the step's
+        opts.pop(k, None)
     try:
         sig = inspect.signature(step).parameters
     except (TypeError, ValueError):  # pragma: no cover
@@ -260,6 +265,23 @@ def _step_options(step: Callable, regime: str, options: dict) -> dict:
     if "cover_threshold" in sig and "cover_threshold" not in opts:
         opts["cover_threshold"] = None
     return opts
+
+
+_MOVIE_OPTIONS = ("relax", "pattern", "pattern_smoothness")
+_PATTERN_DEFAULT = "previous"
+
+
+def pattern_reference(options: dict, regime: str) -> str:
+    """The shrinkwrap regime's ``pattern`` option: which frame's image the wrap is aligned to
+    ('previous', 'keyframe' or 'none'); ``auto`` frames use the shrinkwrap options."""
+    if regime not in ("shrinkwrap", "auto"):
+        return "none"
+    kind = options.get("shrinkwrap", {}).get("pattern", _PATTERN_DEFAULT)
+    kind = "none" if kind in (None, False) else str(kind)
+    if kind not in ("previous", "keyframe", "none"):
+        raise ValueError(f"wrapping.options.shrinkwrap.pattern: expected 'previous', 'keyframe' "
+                         f"or 'none', got {kind!r}")
+    return kind
 
 
 _ICP_TIE = 1.02  # chained ICP: residuals this close fit equally well (see _register_then_wrap)
@@ -357,7 +379,7 @@ def _run_regime(r: str, source: Mesh, target: Mesh, keyframe: Mesh, options: dic
     ``shrinkwrap``: register the previous frame's result onto the target (``register`` kind,
     ICP from the identity since consecutive frames are close), shrink-wrap, then relax
     tangentially towards the registered previous result (the regime's ``relax`` option,
-    :func:`_relax`).
+    :func:`_relax`); :func:`wrap_frame` then aligns it to the image pattern.
     ``moebius``: the Moebius map from the keyframe; then, unless ``register == 'none'``, two
     registered alternatives: a transform fitted to its correspondences seeds an ICP of the
     keyframe onto the target and a shrink-wrap; and a trimmed ICP from the inertia prealignment, a
@@ -436,9 +458,27 @@ def _relax(mesh: Mesh, extra: dict, start: Mesh, keyframe: Mesh, target: Mesh, o
     return relaxed, dict(extra, relax=dict(rep, energy=str(kind)))
 
 
+def _align_pattern(mesh: Mesh, extra: dict, target: Mesh, options: dict,
+                   pattern: tuple | None) -> tuple[Mesh, dict]:
+    """The shrinkwrap regime's pattern stabilization (see :func:`_run_regime`)."""
+    if pattern is None:
+        return mesh, extra
+    volume, ref_mesh, ref_volume = pattern
+    if mesh.faces.shape != ref_mesh.faces.shape or not np.array_equal(mesh.faces,
+                                                                      ref_mesh.faces):
+        return mesh, extra
+    from .stabilize import align_to_pattern
+
+    kw = {}
+    if "pattern_smoothness" in options.get("shrinkwrap", {}):
+        kw["smoothness"] = float(options["shrinkwrap"]["pattern_smoothness"])
+    aligned, rep = align_to_pattern(mesh, volume, ref_mesh, ref_volume, target, **kw)
+    return aligned, dict(extra, pattern=rep)
+
+
 def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
                options: dict | None = None, threshold: float = 1.0,
-               register: str = "affine") -> tuple[Mesh, dict]:
+               register: str = "affine", pattern: tuple | None = None) -> tuple[Mesh, dict]:
     """Wrap one frame: run the regime's step and measure the result.
 
     Parameters
@@ -456,6 +496,11 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
         µm; ``auto`` accepts the first regime whose p95 distance both ways is within it.
     register : {'affine', 'similarity', 'rigid', 'none'}
         Registration around the shrinkwrap and moebius regimes (see :func:`_run_regime`).
+    pattern : (Volume, Mesh, Volume), optional
+        This frame's volume, a reference wrap (same connectivity: the previous frame's result
+        or the keyframe) and the reference frame's volume: the wrap the regime gives (``auto``:
+        the one it chose, unless Moebius) is then slid along the target until the image
+        pattern matches the reference's (:func:`tissuecarto.stabilize.align_to_pattern`).
 
     Returns
     -------
@@ -484,6 +529,13 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
         if score <= threshold:
             break
     r, wrapped, score, fid, extra = best  # type: ignore[misc]
+    if pattern is not None and r != "moebius":
+        # the surfaces leave the tangential part of a non-rigid motion undetermined (and a
+        # chain adds that error up); the image pattern does not
+        wrapped, extra = _align_pattern(wrapped, extra, target, options, pattern)
+        if "pattern" in extra:
+            fid = fidelity(wrapped, target).as_dict()
+            score = _fidelity_score(fid)
     wrapped = wrapped.replace(uv=keyframe.uv, uv_faces=keyframe.uv_faces) \
         if wrapped.uv is None else wrapped
     distortion = None  # a step that refined the mesh has no face-to-face reference
@@ -504,10 +556,12 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
 
 
 def _wrap_task(source: Mesh, target: Mesh, keyframe: Mesh, regime: str, options: dict,
-               threshold: float, register: str) -> tuple[Mesh, dict]:
+               threshold: float, register: str, pattern: tuple | None = None
+               ) -> tuple[Mesh, dict]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return wrap_frame(source, target, keyframe, regime, options, threshold, register)
+        return wrap_frame(source, target, keyframe, regime, options, threshold, register,
+                          pattern)
 
 
 # ------------------------------------------------------------------------------------ projecting
@@ -662,13 +716,50 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
             src = None
             if f.source is not None and f.t != f.keyframe:
                 src = whash(f.source)
-            wrap_hash[t] = _hash({
+            key = {
                 "mesh": digests[t], "keyframe": key_digest[f.keyframe], "key_t": f.keyframe,
                 "regime": "keyframe" if t == f.keyframe else f.regime, "source": src,
                 "options": cfg.options if f.regime == "auto" else cfg.options.get(f.regime, {}),
                 "threshold": cfg.fidelity_threshold if f.regime == "auto" else None,
-                "register": cfg.register})
+                "register": cfg.register}
+            pat = None if t == f.keyframe else pattern_inputs(t)
+            if pat is not None:  # the wrap depends on the images too
+                key["pattern"] = pat
+            wrap_hash[t] = _hash(key)
         return wrap_hash[t]
+
+    def pattern_inputs(t: int) -> dict | None:
+        f = frames[t]
+        kind = pattern_reference(cfg.options, f.regime)
+        if kind == "none" or f.source is None:
+            return None
+        ref = f.source if kind == "previous" else f.keyframe
+        return {"kind": kind, "image": _image_identity(f.image_path),
+                "reference_image": _image_identity(frames[ref].image_path),
+                "channels": list(cfg.channels)}
+
+    volumes: dict[int, Any] = {}
+
+    def volume(t: int):
+        """Frame t's volume (the projected channels) in memory; the last few are kept."""
+        if t not in volumes:
+            from .io.volumes import read_volume
+
+            v = read_volume(frames[t].image_path, axes=cfg.axes, voxel_size=cfg.voxel_size)
+            data = np.asarray(v.data)
+            data = data[list(cfg.channels)] if cfg.channels else data
+            while len(volumes) >= 2:
+                volumes.pop(next(iter(volumes)))
+            volumes[t] = v.replace(data=data)
+        return volumes[t]
+
+    def pattern_args(t: int) -> tuple | None:
+        f = frames[t]
+        kind = pattern_reference(cfg.options, f.regime)
+        if kind == "none" or f.source is None:
+            return None
+        ref = f.source if kind == "previous" else f.keyframe
+        return volume(t), wrapped[ref], volume(ref)
 
     def paths(t: int) -> tuple[Path, Path]:
         return out / "meshes" / f"frame_{t:04d}.obj", out / "meshes" / f"frame_{t:04d}.json"
@@ -734,7 +825,7 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
                 raise TissuecartoError(f"frame t={t}: its source frame {f.source} is missing")
             mesh, rep = _wrap_task(wrapped[f.source], pre.meshes[t], pre.keyframes[f.keyframe],
                                    f.regime, cfg.options, cfg.fidelity_threshold,
-                                   cfg.register)
+                                   cfg.register, pattern_args(t))
             save_wrap(t, mesh, rep)
             done["wrap"].append(t)
             bar.update()

@@ -1,0 +1,219 @@
+"""Pattern stabilization: slide a wrap along its surface until the image pattern it carries
+(nuclei, stripes...) matches a reference frame's.
+
+The surfaces alone do not say where the material went along them: closest-point fitting, a
+registration and any smoothness prior (:mod:`tissuecarto.relax`) leave the tangential part of a
+non-rigid motion undetermined (a constriction narrowing a tube moves the material radially,
+which on the sloping flanks of the neck is partly along the surface), and a chained regime
+adds that error up frame after frame. The image does say it. :func:`align_to_pattern` samples
+the volume on the wrap at fixed points of every triangle (the same points, by barycentric
+coordinates, as on the reference wrap, where the reference volume is sampled), and solves
+for a smooth tangential displacement field minimizing the intensity differences (Gauss-Newton,
+the volume's gradient projected onto the tangent planes; a membrane smoothness term of length
+``smoothness`` µm and a weak pull towards the start keep it well posed where the image has no
+texture), then projects the vertices back onto the target. Each channel is normalized (an
+affine intensity match to the reference, then its spread), so bleaching or a different gain
+between frames does not bias the result.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy import ndimage
+from scipy.sparse.linalg import splu
+
+from .geometry import SurfaceLocator, cotangent_laplacian, face_normals, vertex_normals
+from .mesh import Mesh
+
+__all__ = ["align_to_pattern"]
+
+# barycentric sample points per triangle: centroid, edge midpoints, and one inner point
+# towards each corner (7 points, ~0.4 edge lengths apart)
+_BARY = np.array([[1 / 3, 1 / 3, 1 / 3],
+                  [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5],
+                  [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
+
+
+def _sample_matrix(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    """(m * 7, n) barycentric interpolation of vertex values at the sample points."""
+    m = len(faces)
+    rows = np.repeat(np.arange(m * len(_BARY)), 3)
+    cols = np.repeat(faces, len(_BARY), axis=0).ravel()
+    vals = np.tile(_BARY, (m, 1)).ravel()
+    return sp.csr_matrix((vals, (rows, cols)), shape=(m * len(_BARY), n))
+
+
+def _channels(volume, sigma: float) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Float32 channels (smoothed with a Gaussian of ``sigma`` µm), 1 / voxel size, origin."""
+    data = np.asarray(volume.data)
+    vs = np.asarray(volume.voxel_size, dtype=np.float64)
+    out = []
+    for c in range(data.shape[0]):
+        ch = np.asarray(data[c], dtype=np.float32)
+        if sigma > 0:
+            ch = ndimage.gaussian_filter(ch, sigma / vs, mode="nearest")
+        out.append(np.ascontiguousarray(ch, dtype=np.float32))
+    return out, 1.0 / vs, np.asarray(volume.origin, dtype=np.float64)
+
+
+def _sample(chans, inv_vs, origin, pts: np.ndarray, grad: bool = False):
+    """Values (c, k) at ``pts`` (k, 3) µm, and with ``grad`` their gradients (c, k, 3) per µm
+    (central differences one voxel apart). NaN outside the volume."""
+    from .projection import sample_trilinear
+
+    vox = ((pts - origin) * inv_vs).T  # (3, k)
+    vals = np.stack([sample_trilinear(ch, vox) for ch in chans]).astype(np.float64)
+    if not grad:
+        return vals
+    g = np.empty(vals.shape + (3,))
+    for d in range(3):
+        e = np.zeros((3, 1))
+        e[d] = 1.0
+        for c, ch in enumerate(chans):
+            hi = sample_trilinear(ch, vox + e)
+            lo = sample_trilinear(ch, vox - e)
+            g[c, :, d] = (hi.astype(np.float64) - lo) * (0.5 * inv_vs[d])
+    return vals, g
+
+
+def _tangent_frames(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit tangent vectors (n, 3) per vertex, orthogonal to the vertex normal."""
+    nv = vertex_normals(vertices, faces)
+    a = np.where(np.abs(nv[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t1 = np.cross(nv, a)
+    t1 /= np.maximum(np.linalg.norm(t1, axis=1), 1e-300)[:, None]
+    return t1, np.cross(nv, t1)
+
+
+def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, target: Mesh,
+                     smoothness: float = 16.0, iterations: int = 3, sigma: float = 1.0,
+                     anchor: float = 1e-3, locator: SurfaceLocator | None = None
+                     ) -> tuple[Mesh, dict]:
+    """Slide ``mesh`` along ``target`` so that ``volume`` sampled on it matches
+    ``reference_volume`` sampled on ``reference`` point for point.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The wrap of this frame (on ``target``).
+    volume : Volume
+        This frame's image (:class:`tissuecarto.io.volumes.Volume`, positions in µm).
+    reference : Mesh
+        A wrap with the same connectivity in the reference frame (the keyframe, or the
+        previous frame's result).
+    reference_volume : Volume
+        The reference frame's image, with the same channels.
+    target : Mesh
+        This frame's surface; the result is projected onto it.
+    smoothness : float
+        µm: the length over which the displacement field is smooth (its membrane energy
+        weighs ``(smoothness / mean edge length)**2`` times the mean image term per vertex).
+        Shorter follows the image more closely and its noise too.
+    iterations : int
+        Gauss-Newton rounds.
+    sigma : float
+        µm: Gaussian smoothing of both volumes before sampling (widens the capture range,
+        lowers noise); 0 disables.
+    anchor : float
+        Pull towards the start, relative to the mean image term per vertex: holds the parts
+        where the image has no texture.
+    locator : SurfaceLocator, optional
+        Of ``target``, if already built.
+
+    Returns
+    -------
+    mesh : Mesh
+        The aligned wrap (same connectivity and UV map), on ``target``.
+    report : dict
+        ``moved_median``/``moved_max`` (µm), ``residual_start``/``residual_end`` (RMS of the
+        normalized intensity differences), ``iterations``, ``samples`` (used).
+    """
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    x0 = np.asarray(mesh.vertices, dtype=np.float64)
+    if np.asarray(reference.vertices).shape != x0.shape or not np.array_equal(
+            np.asarray(reference.faces), faces):
+        raise ValueError("align_to_pattern: reference and mesh need the same vertices and faces")
+    n = len(x0)
+    loc = locator or SurfaceLocator(target.vertices, target.faces)
+    B = _sample_matrix(faces, n)
+    ref_ch, ref_inv, ref_org = _channels(reference_volume, sigma)
+    cur_ch, cur_inv, cur_org = _channels(volume, sigma)
+    if len(ref_ch) != len(cur_ch):
+        raise ValueError("align_to_pattern: the two volumes need the same channels")
+    J = _sample(ref_ch, ref_inv, ref_org, B @ np.asarray(reference.vertices, dtype=np.float64))
+    # per channel: affine intensity match of this frame to the reference, then unit spread
+    I0 = _sample(cur_ch, cur_inv, cur_org, B @ x0)
+    gain, off, scale = [], [], []
+    for c in range(len(J)):
+        ok = np.isfinite(J[c]) & np.isfinite(I0[c])
+        sj = float(np.std(J[c][ok])) if ok.any() else 0.0
+        si = float(np.std(I0[c][ok])) if ok.any() else 0.0
+        a = sj / si if si > 0 else 1.0
+        gain.append(a)
+        off.append(float(np.mean(J[c][ok]) - a * np.mean(I0[c][ok])) if ok.any() else 0.0)
+        scale.append(sj if sj > 0 else 1.0)
+    gain, off, scale = (np.asarray(v)[:, None] for v in (gain, off, scale))
+
+    lap = -cotangent_laplacian(x0, faces)  # positive semi-definite
+    L3 = sp.kron(lap, sp.identity(3), format="csr")
+    edges = x0[faces] - x0[np.roll(faces, 1, axis=1)]
+    h = float(np.linalg.norm(edges, axis=2).mean())
+    x = x0.copy()
+    res_start = res_end = None
+    fn0 = face_normals(x0, faces)
+    used = 0
+    for _ in range(int(iterations)):
+        vals, grads = _sample(cur_ch, cur_inv, cur_org, B @ x, grad=True)
+        r = (gain * vals + off - J) / scale  # (c, k)
+        g = grads * (gain / scale)[:, :, None]  # (c, k, 3)
+        ok = np.isfinite(r) & np.isfinite(g).all(axis=2)
+        r = np.where(ok, r, 0.0)
+        g = np.where(ok[:, :, None], g, 0.0)
+        used = int(ok.any(axis=0).sum())
+        rms = float(np.sqrt((r ** 2).sum() / max(ok.sum(), 1)))
+        res_start = rms if res_start is None else res_start
+        res_end = rms
+        t1, t2 = _tangent_frames(x, faces)
+        # Jacobian of the residuals w.r.t. the tangential coordinates (a1, a2) of each vertex
+        Bc = B.tocoo()
+        blocks = []
+        for c in range(len(r)):
+            gk = g[c][Bc.row]  # (nnz, 3)
+            d1 = Bc.data * np.einsum("ij,ij->i", gk, t1[Bc.col])
+            d2 = Bc.data * np.einsum("ij,ij->i", gk, t2[Bc.col])
+            blocks.append(sp.csr_matrix(
+                (np.concatenate([d1, d2]), (np.concatenate([Bc.row, Bc.row]),
+                                            np.concatenate([2 * Bc.col, 2 * Bc.col + 1]))),
+                shape=(B.shape[0], 2 * n)))
+        Jd = sp.vstack(blocks).tocsr()
+        H = (Jd.T @ Jd).tocsr()
+        data_scale = max(float(H.diagonal().mean()), 1e-12)
+        lam = data_scale * (float(smoothness) / h) ** 2 / max(float(lap.diagonal().mean()), 1e-12)
+        mu = anchor * data_scale
+        vi = np.repeat(np.arange(n), 3)  # vertex of each coordinate
+        Tm = sp.csr_matrix((np.concatenate([t1.ravel(), t2.ravel()]),
+                            (np.tile(np.arange(3 * n), 2), np.concatenate([2 * vi, 2 * vi + 1]))),
+                           shape=(3 * n, 2 * n))
+        R = (Tm.T @ (lam * L3 + mu * sp.identity(3 * n)) @ Tm).tocsr()
+        D = (x - x0).ravel()
+        rhs = -(Jd.T @ r.ravel()) - Tm.T @ ((lam * L3 + mu * sp.identity(3 * n)) @ D)
+        a = splu((H + R).tocsc()).solve(rhs)
+        step = (Tm @ a).reshape(n, 3)
+        for _half in range(4):  # no triangle may turn over
+            _, _, xn, _ = loc.query(x + step)
+            if (np.einsum("ij,ij->i", face_normals(xn, faces), fn0) > 0).all():
+                break
+            step *= 0.5
+        else:
+            break
+        x = xn
+    vals = _sample(cur_ch, cur_inv, cur_org, B @ x)
+    r = (gain * vals + off - J) / scale
+    if res_start is not None:
+        res_end = float(np.sqrt(np.nanmean(r ** 2)))
+    moved = np.linalg.norm(x - x0, axis=1)
+    return mesh.replace(vertices=x), {
+        "moved_median": float(np.median(moved)), "moved_max": float(moved.max()),
+        "residual_start": res_start, "residual_end": res_end,
+        "iterations": int(iterations), "samples": used, "smoothness": float(smoothness)}
