@@ -322,11 +322,12 @@ def _longest_side_closure(split: np.ndarray, face_edges: np.ndarray, length: np.
 
 def _any_side_longer(vertices: np.ndarray, faces: np.ndarray, max_edge: float) -> bool:
     """Whether some face side is longer than ``max_edge`` (one gather per corner)."""
-    corners = [vertices[faces[:, k]] for k in range(3)]
+    vt = np.ascontiguousarray(np.asarray(vertices).T)
+    cols = [vt[:, faces[:, k]] for k in range(3)]  # (3, m) per corner: cheaper gathers
     lim = max_edge * max_edge
     for k in range(3):
-        d = corners[(k + 1) % 3] - corners[k]
-        if np.any(np.einsum("ij,ij->i", d, d) > lim):
+        d = cols[(k + 1) % 3] - cols[k]
+        if np.any(np.einsum("ij,ij->j", d, d) > lim):
             return True
     return False
 

@@ -213,21 +213,23 @@ def _pcg_correction(a: sp.csr_matrix, rhs: np.ndarray, x: np.ndarray, rtol: floa
     goal = np.maximum(rtol * r0, atol * np.sqrt(len(x)))
     if np.all(r0 <= goal):
         return x
-    minv = 1.0 / a.diagonal()
-    z = minv[:, None] * r
+    minv = (1.0 / a.diagonal())[:, None]
+    z = minv * r
     p = z.copy()
     rz = np.einsum("ij,ij->j", r, z)
     d = np.zeros_like(x)
+    tmp = np.empty_like(x)  # in-place updates: the same arithmetic without temporaries
     for _ in range(int(maxiter)):
         ap = a @ p
         alpha = rz / np.maximum(np.einsum("ij,ij->j", p, ap), 1e-300)
-        d += alpha * p
-        r -= alpha * ap
+        d += np.multiply(alpha, p, out=tmp)
+        r -= np.multiply(alpha, ap, out=tmp)
         if np.all(np.linalg.norm(r, axis=0) <= goal):
             return x + d
-        z = minv[:, None] * r
+        np.multiply(minv, r, out=z)
         rz_new = np.einsum("ij,ij->j", r, z)
-        p = z + (rz_new / np.maximum(rz, 1e-300)) * p
+        p *= rz_new / np.maximum(rz, 1e-300)
+        p += z
         rz = rz_new
     return None
 
@@ -532,7 +534,10 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
         tree = cKDTree(out.vertices, balanced_tree=False, compact_nodes=False)
         dnear, near = tree.query(tv, workers=-1)
         off = np.abs(np.einsum("ij,ij->i", tv - out.vertices[near], vn[near]))
-        side = out.vertices[out.faces[:, 1]] - out.vertices[out.faces[:, 0]]
+        side = np.empty((out.n_faces, 3))  # one coordinate at a time: cheaper gathers
+        for k in range(3):
+            xk = out.vertices[:, k]
+            side[:, k] = xk[out.faces[:, 1]] - xk[out.faces[:, 0]]
         mean_edge = float(np.linalg.norm(side, axis=1).mean())
         cand = np.flatnonzero((off > 0.25 * threshold) | (dnear > 0.75 * mean_edge))
         if len(cand):
@@ -1020,8 +1025,10 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     options.pop("project", None)
     if max_edge is None:
         ref = keyframe if keyframe is not None else source
-        side = ref.vertices[np.roll(ref.faces, -1, axis=1)] - ref.vertices[ref.faces]
-        max_edge = 2.0 * float(np.linalg.norm(side, axis=-1).mean())
+        if "mean_side" not in ref._cache:  # the same keyframe serves every frame of a chain
+            side = ref.vertices[np.roll(ref.faces, -1, axis=1)] - ref.vertices[ref.faces]
+            ref._cache["mean_side"] = float(np.linalg.norm(side, axis=-1).mean())
+        max_edge = 2.0 * ref._cache["mean_side"]
     if register:
         from .registration import register as rigid_register
 
@@ -1050,7 +1057,8 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
                                 active=near, adjacency=adj, **opts)
         info["rounds"] += more["rounds"]
         c2, f2 = more.pop("closest"), more.pop("closest_fresh")
-        moved = np.any(fit.vertices != refined.vertices, axis=1)
+        a, b = fit.vertices, refined.vertices
+        moved = (a[:, 0] != b[:, 0]) | (a[:, 1] != b[:, 1]) | (a[:, 2] != b[:, 2])
         known &= ~moved
         known_c[f2], known[f2] = c2[f2], True
     else:
