@@ -21,9 +21,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 from scipy import ndimage
-from scipy.sparse.linalg import splu
 
 from .geometry import SurfaceLocator, cotangent_laplacian, face_normals, vertex_normals
+from .linsolve import solve_spd
 from .mesh import Mesh
 
 __all__ = ["align_to_pattern"]
@@ -198,7 +198,7 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
         R = (Tm.T @ (lam * L3 + mu * sp.identity(3 * n)) @ Tm).tocsr()
         D = (x - x0).ravel()
         rhs = -(Jd.T @ r.ravel()) - Tm.T @ ((lam * L3 + mu * sp.identity(3 * n)) @ D)
-        a = splu((H + R).tocsc()).solve(rhs)
+        a = solve_spd(H + R, rhs, block=2)
         step = (Tm @ a).reshape(n, 3)
         for _half in range(4):  # no triangle may turn over
             _, _, xn, _ = loc.query(x + step)
