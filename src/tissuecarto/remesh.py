@@ -323,13 +323,13 @@ def _longest_side_closure(split: np.ndarray, face_edges: np.ndarray, length: np.
 def _any_side_longer(vertices: np.ndarray, faces: np.ndarray, max_edge: float) -> bool:
     """Whether some face side is longer than ``max_edge`` (one gather per corner)."""
     vt = np.ascontiguousarray(np.asarray(vertices).T)
-    cols = [vt[:, faces[:, k]] for k in range(3)]  # (3, m) per corner: cheaper gathers
-    lim = max_edge * max_edge
-    for k in range(3):
-        d = cols[(k + 1) % 3] - cols[k]
-        if np.any(np.einsum("ij,ij->j", d, d) > lim):
-            return True
-    return False
+    sq = np.zeros((3, len(faces)))  # squared side lengths, one coordinate at a time
+    for x in vt:
+        c = [x[faces[:, k]] for k in range(3)]
+        for k in range(3):
+            d = c[(k + 1) % 3] - c[k]
+            sq[k] += d * d
+    return bool(np.any(sq > max_edge * max_edge))
 
 
 def subdivide_adaptive(mesh: Mesh, max_edge: float, max_passes: int = 8,
