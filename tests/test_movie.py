@@ -81,6 +81,10 @@ def test_config_loads_and_resolves_paths(movie_dir):
      "wrapping.options.shrinkwrap.pattern"),
     ("[wrapping.options.shrinkwrap]\npattern_smoothness = 0\n",
      "wrapping.options.shrinkwrap.pattern_smoothness"),
+    ("[wrapping.options.moebius]\npattern = 'previous'\n",
+     "wrapping.options.moebius.pattern"),
+    ("[wrapping.options.moebius]\npattern_iterations = 0\n",
+     "wrapping.options.moebius.pattern_iterations"),
 ])
 def test_config_errors_name_the_field(movie_dir, extra, field):
     p = _toml(movie_dir, BASE + extra)
@@ -291,3 +295,25 @@ def test_shrinkwrap_aligns_to_the_image_pattern(tmp_path):
     # and max 5.2 -> 2.1 px (grid 512)
     assert e1 < 0.6 * e0 and d1.median < 0.5 * d0.median and d1.max < 0.6 * d0.max
     assert d1.median < 0.7 and d1.max < 3.0
+
+
+def test_moebius_frames_align_to_the_keyframe_pattern(tmp_path):
+    # large deformation, every frame from the keyframe: aligned to the keyframe's image the
+    # wraps follow the material better, and each frame's reference is the keyframe
+    from tissuecarto.synthetic import correspondence_error
+
+    figures = {}
+    for pattern in ("keyframe", "none"):
+        mv = synthetic_movie(shape="egg", deformation="large", n_frames=4, n_vertices=1000,
+                             n_spots=60, voxel_size=(2.0, 1.5, 1.5), seed=0)
+        toml = write_synthetic_movie(tmp_path / pattern, movie=mv, regime="moebius", grid=32)
+        toml.write_text(toml.read_text().replace(
+            "[projection]", f'[wrapping.options.moebius]\npattern = "{pattern}"\n\n'
+                            "[projection]"))
+        cfg = load_config(toml)
+        res = run_movie(cfg, workers=2, progress=False, report=False)
+        assert all(("pattern" in f["step"]) == (pattern != "none") for f in res.frames[1:])
+        w = [read_mesh(cfg.output / "meshes" / f"frame_{t:04d}.obj") for t in cfg.times]
+        figures[pattern] = np.percentile(correspondence_error(w, mv)[1:], 95)
+    # measured: p95 correspondence error 2.07 -> 0.70 µm
+    assert figures["keyframe"] < 0.5 * figures["none"]

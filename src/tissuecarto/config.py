@@ -33,6 +33,10 @@ Example (paths are relative to the TOML file's folder)::
                                            # along the surface until the image matches that
                                            # frame's (the surfaces alone leave it undetermined)
     # pattern_smoothness = 16.0            # µm: how smooth that sliding is
+    # pattern_iterations = 3               # Gauss-Newton rounds of it
+    # [wrapping.options.moebius]
+    # pattern = "keyframe"                 # keyframe | none: the same, to the keyframe's
+                                           # image (6 rounds by default)
 
     [projection]
     grid = 512                             # UV grid steps per side
@@ -396,14 +400,23 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
         if k not in AUTO_ORDER:
             raise ConfigError(f"{origin}wrapping.options.{k}: unknown regime (expected one of "
                               f"{', '.join(AUTO_ORDER)})")
-    pat = opts.get("shrinkwrap", {}).get("pattern", "previous")
-    if pat not in ("previous", "keyframe", "none", False):
-        raise ConfigError(f"{origin}wrapping.options.shrinkwrap.pattern: expected 'previous', "
-                          f"'keyframe' or 'none', got {pat!r}")
-    sm = opts.get("shrinkwrap", {}).get("pattern_smoothness", 16.0)
-    if isinstance(sm, bool) or not isinstance(sm, (int, float)) or not sm > 0:
-        raise ConfigError(f"{origin}wrapping.options.shrinkwrap.pattern_smoothness: expected a "
-                          f"length in µm > 0, got {sm!r}")
+    # pattern alignment (tissuecarto.movie.PATTERN_CHOICES): the moebius regime's frames are
+    # independent, so it aligns to the keyframe only
+    for name, allowed in (("shrinkwrap", ("previous", "keyframe", "none")),
+                          ("moebius", ("keyframe", "none"))):
+        o = opts.get(name, {})
+        pat = o.get("pattern", allowed[0])
+        if pat is not False and pat not in allowed:
+            raise ConfigError(f"{origin}wrapping.options.{name}.pattern: expected "
+                              f"{' or '.join(repr(a) for a in allowed)}, got {pat!r}")
+        sm = o.get("pattern_smoothness", 16.0)
+        if isinstance(sm, bool) or not isinstance(sm, (int, float)) or not sm > 0:
+            raise ConfigError(f"{origin}wrapping.options.{name}.pattern_smoothness: expected a "
+                              f"length in µm > 0, got {sm!r}")
+        it = o.get("pattern_iterations", 3)
+        if isinstance(it, bool) or not isinstance(it, int) or it < 1:
+            raise ConfigError(f"{origin}wrapping.options.{name}.pattern_iterations: expected an "
+                              f"integer >= 1, got {it!r}")
     wr.finish()
 
     # ---- projection

@@ -19,7 +19,9 @@ keyframes carry a UV map, every mesh overlaps its volume, channels exist), then
    frames are then slid along the surface until the image pattern matches the previous
    frame's, :func:`tissuecarto.stabilize.align_to_pattern`, options ``pattern = "previous" |
    "keyframe" | "none"`` and ``pattern_smoothness`` in µm under
-   ``[wrapping.options.shrinkwrap]``). ``auto`` tries
+   ``[wrapping.options.shrinkwrap]``; ``moebius`` frames are aligned to the keyframe's image
+   pattern in the same way, ``pattern = "keyframe" | "none"`` under
+   ``[wrapping.options.moebius]``, so they stay independent). ``auto`` tries
    ``fixed, rigid, shrinkwrap, moebius`` in that order and keeps the first whose fidelity
    (p95 distance in µm, both ways) is within ``fidelity_threshold``, else the best one;
 2. **projects** each frame's volume onto its wrapped mesh (independent, parallel: local worker
@@ -267,20 +269,33 @@ def _step_options(step: Callable, regime: str, options: dict) -> dict:
     return opts
 
 
-_MOVIE_OPTIONS = ("relax", "pattern", "pattern_smoothness")
-_PATTERN_DEFAULT = "previous"
+_MOVIE_OPTIONS = ("relax", "pattern", "pattern_smoothness", "pattern_iterations")
+# per regime: the default pattern reference, the references allowed, Gauss-Newton rounds
+# (a Moebius frame starts further from its reference, the keyframe, than a chained frame from
+# the previous one)
+PATTERN_CHOICES = {"shrinkwrap": ("previous", ("previous", "keyframe", "none"), 3),
+                   "moebius": ("keyframe", ("keyframe", "none"), 6)}
+
+
+def _options_regime(regime: str) -> str | None:
+    """Whose ``[wrapping.options.<regime>]`` table holds a regime's pattern options (``auto``
+    frames use the shrinkwrap one's)."""
+    return {"shrinkwrap": "shrinkwrap", "auto": "shrinkwrap", "moebius": "moebius"}.get(regime)
 
 
 def pattern_reference(options: dict, regime: str) -> str:
-    """The shrinkwrap regime's ``pattern`` option: which frame's image the wrap is aligned to
-    ('previous', 'keyframe' or 'none'); ``auto`` frames use the shrinkwrap options."""
-    if regime not in ("shrinkwrap", "auto"):
+    """A regime's ``pattern`` option: which frame's image the wrap is aligned to ('previous',
+    'keyframe' or 'none'; the moebius regime: 'keyframe' or 'none', so that its frames stay
+    independent); ``auto`` frames use the shrinkwrap options, other regimes have none."""
+    name = _options_regime(regime)
+    if name is None:
         return "none"
-    kind = options.get("shrinkwrap", {}).get("pattern", _PATTERN_DEFAULT)
+    default, allowed, _ = PATTERN_CHOICES[name]
+    kind = options.get(name, {}).get("pattern", default)
     kind = "none" if kind in (None, False) else str(kind)
-    if kind not in ("previous", "keyframe", "none"):
-        raise ValueError(f"wrapping.options.shrinkwrap.pattern: expected 'previous', 'keyframe' "
-                         f"or 'none', got {kind!r}")
+    if kind not in allowed:
+        raise ValueError(f"wrapping.options.{name}.pattern: expected "
+                         f"{', '.join(repr(a) for a in allowed)}, got {kind!r}")
     return kind
 
 
@@ -459,8 +474,9 @@ def _relax(mesh: Mesh, extra: dict, start: Mesh, keyframe: Mesh, target: Mesh, o
 
 
 def _align_pattern(mesh: Mesh, extra: dict, target: Mesh, options: dict,
-                   pattern: tuple | None) -> tuple[Mesh, dict]:
-    """The shrinkwrap regime's pattern stabilization (see :func:`_run_regime`)."""
+                   pattern: tuple | None, regime: str = "shrinkwrap") -> tuple[Mesh, dict]:
+    """A regime's pattern stabilization (see :func:`_run_regime`), with the options of
+    ``[wrapping.options.<regime>]`` (``auto``: the shrinkwrap ones)."""
     if pattern is None:
         return mesh, extra
     volume, ref_mesh, ref_volume = pattern
@@ -469,9 +485,11 @@ def _align_pattern(mesh: Mesh, extra: dict, target: Mesh, options: dict,
         return mesh, extra
     from .stabilize import align_to_pattern
 
-    kw = {}
-    if "pattern_smoothness" in options.get("shrinkwrap", {}):
-        kw["smoothness"] = float(options["shrinkwrap"]["pattern_smoothness"])
+    name = _options_regime(regime) or "shrinkwrap"
+    opts = options.get(name, {})
+    kw = {"iterations": int(opts.get("pattern_iterations", PATTERN_CHOICES[name][2]))}
+    if "pattern_smoothness" in opts:
+        kw["smoothness"] = float(opts["pattern_smoothness"])
     aligned, rep = align_to_pattern(mesh, volume, ref_mesh, ref_volume, target, **kw)
     return aligned, dict(extra, pattern=rep)
 
@@ -529,10 +547,11 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
         if score <= threshold:
             break
     r, wrapped, score, fid, extra = best  # type: ignore[misc]
-    if pattern is not None and r != "moebius":
+    if pattern is not None and (r != "moebius" or regime == "moebius"):
         # the surfaces leave the tangential part of a non-rigid motion undetermined (and a
-        # chain adds that error up); the image pattern does not
-        wrapped, extra = _align_pattern(wrapped, extra, target, options, pattern)
+        # chain adds that error up); the image pattern does not. (An auto frame that fell
+        # back to Moebius has the previous frame, not the keyframe, as its reference.)
+        wrapped, extra = _align_pattern(wrapped, extra, target, options, pattern, regime)
         if "pattern" in extra:
             fid = fidelity(wrapped, target).as_dict()
             score = _fidelity_score(fid)
@@ -555,9 +574,28 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
     return wrapped, report
 
 
+def _read_pattern_volume(path: str, axes: str | None, voxel_size, channels: list):
+    """One frame's volume for pattern alignment: the movie's channels, in memory."""
+    from .io.volumes import read_volume
+
+    v = read_volume(path, axes=axes, voxel_size=voxel_size)
+    data = np.asarray(v.data)
+    return v.replace(data=data[list(channels)] if channels else data)
+
+
 def _wrap_task(source: Mesh, target: Mesh, keyframe: Mesh, regime: str, options: dict,
-               threshold: float, register: str, pattern: tuple | None = None
+               threshold: float, register: str, pattern: tuple | dict | None = None
                ) -> tuple[Mesh, dict]:
+    """One frame's wrap in a worker. ``pattern``: as for :func:`wrap_frame`, or, for an
+    independent frame, ``{"image", "reference_image", "axes", "voxel_size", "channels"}``:
+    the two volumes are read here (the keyframe is the reference wrap), so a task carries
+    file names, not images."""
+    if isinstance(pattern, dict):
+        pattern = (_read_pattern_volume(pattern["image"], pattern["axes"],
+                                        pattern["voxel_size"], pattern["channels"]),
+                   keyframe,
+                   _read_pattern_volume(pattern["reference_image"], pattern["axes"],
+                                        pattern["voxel_size"], pattern["channels"]))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return wrap_frame(source, target, keyframe, regime, options, threshold, register,
@@ -731,7 +769,7 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
     def pattern_inputs(t: int) -> dict | None:
         f = frames[t]
         kind = pattern_reference(cfg.options, f.regime)
-        if kind == "none" or f.source is None:
+        if kind == "none" or (kind == "previous" and f.source is None):
             return None
         ref = f.source if kind == "previous" else f.keyframe
         return {"kind": kind, "image": _image_identity(f.image_path),
@@ -743,20 +781,17 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
     def volume(t: int):
         """Frame t's volume (the projected channels) in memory; the last few are kept."""
         if t not in volumes:
-            from .io.volumes import read_volume
-
-            v = read_volume(frames[t].image_path, axes=cfg.axes, voxel_size=cfg.voxel_size)
-            data = np.asarray(v.data)
-            data = data[list(cfg.channels)] if cfg.channels else data
+            v = _read_pattern_volume(str(frames[t].image_path), cfg.axes, cfg.voxel_size,
+                                     list(cfg.channels))
             while len(volumes) >= 2:
                 volumes.pop(next(iter(volumes)))
-            volumes[t] = v.replace(data=data)
+            volumes[t] = v
         return volumes[t]
 
     def pattern_args(t: int) -> tuple | None:
         f = frames[t]
         kind = pattern_reference(cfg.options, f.regime)
-        if kind == "none" or f.source is None:
+        if kind == "none" or (kind == "previous" and f.source is None):
             return None
         ref = f.source if kind == "previous" else f.keyframe
         return volume(t), wrapped[ref], volume(ref)
@@ -808,9 +843,18 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
             bar.update()
         # independent frames (start from the keyframe) in parallel
         indep = [t for t in todo if t not in wrapped and frames[t].source is None]
+
+        def pattern_spec(t: int) -> dict | None:  # read in the worker (see _wrap_task)
+            if pattern_inputs(t) is None:
+                return None
+            return {"image": str(frames[t].image_path),
+                    "reference_image": str(frames[frames[t].keyframe].image_path),
+                    "axes": cfg.axes, "voxel_size": cfg.voxel_size,
+                    "channels": list(cfg.channels)}
+
         tasks = [(pre.keyframes[frames[t].keyframe], pre.meshes[t],
                   pre.keyframes[frames[t].keyframe], frames[t].regime, cfg.options,
-                  cfg.fidelity_threshold, cfg.register) for t in indep]
+                  cfg.fidelity_threshold, cfg.register, pattern_spec(t)) for t in indep]
         for i, (mesh, rep) in executor.run(_wrap_task, tasks):
             save_wrap(indep[i], mesh, rep)
             done["wrap"].append(indep[i])
