@@ -531,14 +531,20 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
         face = np.zeros(len(tv), dtype=np.int64)
         bary = np.zeros((len(tv), 3))
         vn = _vertex_normals(out.vertices, out.faces)
-        tree = cKDTree(out.vertices, balanced_tree=False, compact_nodes=False)
-        dnear, near = tree.query(tv, workers=-1)
-        off = np.abs(np.einsum("ij,ij->i", tv - out.vertices[near], vn[near]))
         side = np.empty((out.n_faces, 3))  # one coordinate at a time: cheaper gathers
         for k in range(3):
             xk = out.vertices[:, k]
             side[:, k] = xk[out.faces[:, 1]] - xk[out.faces[:, 0]]
         mean_edge = float(np.linalg.norm(side, axis=1).mean())
+        tree = cKDTree(out.vertices, balanced_tree=False, compact_nodes=False)
+        # a nearest vertex farther than 0.75 mean edges makes a candidate whatever it is: the
+        # search stops there (faster; the nearest vertices within it are the same)
+        dnear, near = tree.query(tv, workers=-1, distance_upper_bound=(
+            0.75 * mean_edge * (1.0 + 1e-9) + 1e-12))
+        found = np.flatnonzero(np.isfinite(dnear))
+        off = np.full(len(tv), np.inf)
+        nf = near[found]
+        off[found] = np.abs(np.einsum("ij,ij->i", tv[found] - out.vertices[nf], vn[nf]))
         cand = np.flatnonzero((off > 0.25 * threshold) | (dnear > 0.75 * mean_edge))
         if len(cand):
             _, nn = tree.query(tv[cand], k=min(8, out.n_vertices))
