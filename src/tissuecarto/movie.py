@@ -766,13 +766,19 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
             wrap_hash[t] = _hash(key)
         return wrap_hash[t]
 
-    def pattern_inputs(t: int) -> dict | None:
+    def pattern_frame(t: int) -> tuple[str, int] | None:
+        """(kind, the frame whose image frame t is aligned to), or None."""
         f = frames[t]
         kind = pattern_reference(cfg.options, f.regime)
         if kind == "none" or (kind == "previous" and f.source is None):
             return None
-        ref = f.source if kind == "previous" else f.keyframe
-        return {"kind": kind, "image": _image_identity(f.image_path),
+        return kind, (f.source if kind == "previous" else f.keyframe)
+
+    def pattern_inputs(t: int) -> dict | None:
+        if (choice := pattern_frame(t)) is None:
+            return None
+        kind, ref = choice
+        return {"kind": kind, "image": _image_identity(frames[t].image_path),
                 "reference_image": _image_identity(frames[ref].image_path),
                 "channels": list(cfg.channels)}
 
@@ -789,11 +795,9 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
         return volumes[t]
 
     def pattern_args(t: int) -> tuple | None:
-        f = frames[t]
-        kind = pattern_reference(cfg.options, f.regime)
-        if kind == "none" or (kind == "previous" and f.source is None):
+        if (choice := pattern_frame(t)) is None:
             return None
-        ref = f.source if kind == "previous" else f.keyframe
+        ref = choice[1]
         return volume(t), wrapped[ref], volume(ref)
 
     def paths(t: int) -> tuple[Path, Path]:
