@@ -219,3 +219,29 @@ def test_uv_stretch_of_a_scaled_planar_map():
     uv = p.vertices[:, :2] * [0.1, 0.05]  # 0.1 per µm along x, 0.05 along y
     s = uv_stretch(p.replace(uv=uv, uv_faces=p.faces))
     np.testing.assert_allclose(s, 0.1)
+
+
+def test_uv_drift_across_the_seam_of_a_cylindrical_map():
+    # a static movie whose second "wrap" is the first turned by 0.2 degrees about the map's
+    # axis: every point moves by 0.2 / 360 of the circumference, about 0.3 px at grid 512,
+    # also the points that the turn carries across the seam (the map compresses its last
+    # strip, so its two sides are not exactly 1 apart in u)
+    from tissuecarto.synthetic import MaterialPoints, _seam_period, keyframe_uv
+
+    mv = synthetic_movie(shape=ellipsoid((30.0, 18.0, 18.0), subdivisions=4),
+                         deformation="static", n_frames=2, n_vertices=900, render=False, seed=1)
+    key = keyframe_uv(mv, 0)
+    a = math.radians(0.2)
+    c = key.vertices.mean(axis=0)
+    rot = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+    turned = key.with_vertices((key.vertices - c) @ rot.T + c)
+    ref = mv.reference
+    dense = MaterialPoints(np.arange(ref.n_faces), np.full((ref.n_faces, 3), 1 / 3))
+    drift = uv_drift([key, turned], mv, grid=512, material=dense, periodic=(True, False))
+    period = _seam_period(key, 0, np.array([0.5]))
+    assert 0.9 < period[0] < 1.0  # the compressed seam strip
+    assert drift.median < 0.5 and drift.max < 1.5
+    # measured the plain way round (period 1), the seam points jump by the compression
+    uv = drift.uv
+    du = np.abs((uv[1, :, 0] - uv[0, :, 0] + 0.5) % 1.0 - 0.5) * 511
+    assert du.max() > 5.0

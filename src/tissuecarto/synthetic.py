@@ -731,6 +731,35 @@ def uv_of_points(mesh: Mesh, points: np.ndarray) -> np.ndarray:
     return np.einsum("nk,nkd->nd", bary, mesh.uv[mesh.uv_faces[face]])
 
 
+def _seam_period(mesh: Mesh, axis: int, other: np.ndarray) -> np.ndarray | float:
+    """The period of a periodic UV map along ``axis``, as a function of the other coordinate.
+
+    A seamed map identifies the two UV copies of each seam vertex; their distance along
+    ``axis`` is the period there (1 for an exact map; less where the map compresses its last
+    strip so that the seam faces fit in [0, 1], see :func:`tissuecarto.uv.cylindrical_uv`).
+    Interpolated over the seam vertices at ``other`` (any shape); 1 without seam vertices."""
+    if mesh.uv is None:
+        return 1.0
+    owner = mesh.uv_to_vertex()
+    used = owner >= 0
+    idx = np.flatnonzero(used)
+    u = mesh.uv[idx, axis]
+    lo = np.full(mesh.n_vertices, np.inf)
+    hi = np.full(mesh.n_vertices, -np.inf)
+    np.minimum.at(lo, owner[idx], u)
+    np.maximum.at(hi, owner[idx], u)
+    copies = np.bincount(owner[idx], minlength=mesh.n_vertices)
+    # exactly two copies: a seam vertex (a pole vertex of a spherical map has one per face)
+    seam = np.flatnonzero((copies == 2) & (hi - lo > 0.5))
+    if not len(seam):
+        return 1.0
+    o = np.zeros(mesh.n_vertices)
+    np.add.at(o, owner[idx], mesh.uv[idx, 1 - axis])
+    o /= np.maximum(copies, 1)
+    order = np.argsort(o[seam])
+    return np.interp(other, o[seam][order], (hi - lo)[seam][order])
+
+
 def uv_drift(wrapped: Sequence[Mesh], movie: SyntheticMovie, grid: int = 512,
              material: MaterialPoints | None = None,
              periodic: tuple[bool, bool] = (False, False)) -> DriftStats:
@@ -751,7 +780,8 @@ def uv_drift(wrapped: Sequence[Mesh], movie: SyntheticMovie, grid: int = 512,
     material : MaterialPoints, optional
         Points to track (default: the movie's spots).
     periodic : (bool, bool)
-        Whether u and v wrap around (periodic maps: measure the shorter way round).
+        Whether u and v wrap around (periodic maps: measure the shorter way round, across the
+        seam by the map's own identification of its two sides, :func:`_seam_period`).
     """
     material = movie.spots if material is None else material
     uv = np.stack([uv_of_points(w, movie.positions(material, t))
@@ -759,7 +789,9 @@ def uv_drift(wrapped: Sequence[Mesh], movie: SyntheticMovie, grid: int = 512,
     d = uv[:, None, :, :] - uv[None, :, :, :]  # (T, T, n, 2)
     for ax in (0, 1):
         if periodic[ax]:
-            d[..., ax] = (d[..., ax] + 0.5) % 1.0 - 0.5
+            period = _seam_period(wrapped[0], ax, 0.5 * (uv[:, None, :, 1 - ax]
+                                                         + uv[None, :, :, 1 - ax]))
+            d[..., ax] = (d[..., ax] + 0.5 * period) % period - 0.5 * period
     px = np.linalg.norm(d, axis=-1) * (grid - 1)  # (T, T, n)
     iu = np.triu_indices(len(wrapped), k=1)
     vals = px[iu].ravel() if len(wrapped) > 1 else np.zeros(1)
