@@ -32,18 +32,33 @@ def _tri(vertices: np.ndarray, faces: np.ndarray):
     return v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
 
 
+def _cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m, 3) ``np.cross(b - a, c - a)`` of each triangle (a, b, c), the same arithmetic from
+    one-coordinate gathers (faster than gathering rows)."""
+    vt = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64).T)
+    f = np.asarray(faces, dtype=np.int64)
+    f0, f1, f2 = f[:, 0], f[:, 1], f[:, 2]
+    x, y, z = vt[0], vt[1], vt[2]
+    x0, y0, z0 = x[f0], y[f0], z[f0]
+    ux, uy, uz = x[f1] - x0, y[f1] - y0, z[f1] - z0
+    wx, wy, wz = x[f2] - x0, y[f2] - y0, z[f2] - z0
+    n = np.empty((len(f), 3))
+    n[:, 0] = uy * wz - uz * wy
+    n[:, 1] = uz * wx - ux * wz
+    n[:, 2] = ux * wy - uy * wx
+    return n
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m, 3) unit normals of each triangle (zero for degenerate triangles)."""
-    a, b, c = _tri(vertices, faces)
-    n = np.cross(b - a, c - a)
+    n = _cross(vertices, faces)
     ln = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) unit vertex normals: area-weighted sum of adjacent face normals."""
-    a, b, c = _tri(vertices, faces)
-    n = np.cross(b - a, c - a)  # length = 2 * area, so the sum is area weighted
+    n = _cross(vertices, faces)  # length = 2 * area, so the sum is area weighted
     nv = len(vertices)
     idx = np.asarray(faces, dtype=np.int64).T.ravel()  # corner 0 of every face, then 1, 2
     out = np.empty((nv, 3))
