@@ -60,15 +60,21 @@ def _refine(mesh: Mesh, split3: np.ndarray, face_edges: np.ndarray, edges: np.nd
     if has_uv:
         uf = mesh.uv_faces
         k = len(mesh.uv)
-        uedges, uface_edges = _face_edges(uf, k)
-        # a UV edge splits when its 3D side splits
-        usplit = np.zeros(len(uedges), dtype=bool)
-        usplit[uface_edges[mid >= 0]] = True
-        usel = np.flatnonzero(usplit)
-        unew = np.full(len(uedges), -1, dtype=np.int64)
-        unew[usel] = k + np.arange(len(usel))
-        uv = np.vstack([mesh.uv, 0.5 * (mesh.uv[uedges[usel, 0]] + mesh.uv[uedges[usel, 1]])])
-        umid = unew[uface_edges]
+        # a UV edge splits when its 3D side splits (a UV edge has one 3D edge, so every side
+        # on it splits); the new UV vertices follow the order of the split UV edges' keys, as
+        # in the full UV edge list, but only the sides of split faces are looked at
+        side = mid >= 0
+        rows = np.flatnonzero(side.any(axis=1))
+        ur = uf[rows].astype(np.int64)
+        ug = ur[:, [1, 2, 0]]
+        ukey = np.minimum(ur, ug) * (k + 1) + np.maximum(ur, ug)
+        split_keys = np.unique(ukey[side[rows]])
+        uv = np.vstack([mesh.uv, 0.5 * (mesh.uv[split_keys // (k + 1)] +
+                                        mesh.uv[split_keys % (k + 1)])])
+        umid = np.full(uf.shape, -1, dtype=np.int64)
+        sub = np.full(ukey.shape, -1, dtype=np.int64)
+        sub[side[rows]] = k + np.searchsorted(split_keys, ukey[side[rows]])
+        umid[rows] = sub
     nsplit = (mid >= 0).sum(axis=1)
 
     out_f, out_uf = [f[nsplit == 0]], [uf[nsplit == 0]] if has_uv else []
