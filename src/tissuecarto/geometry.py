@@ -17,6 +17,7 @@ __all__ = [
     "closest_points",
     "cotangent_laplacian",
     "face_areas",
+    "face_cross",
     "face_normals",
     "interpolate_barycentric",
     "mass_matrix",
@@ -32,9 +33,10 @@ def _tri(vertices: np.ndarray, faces: np.ndarray):
     return v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
 
 
-def _cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m, 3) ``np.cross(b - a, c - a)`` of each triangle (a, b, c), the same arithmetic from
-    one-coordinate gathers (faster than gathering rows)."""
+def face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m, 3) un-normalized face normals ``np.cross(b - a, c - a)`` of each triangle
+    (a, b, c), length twice the area (µm²); the same arithmetic from one-coordinate gathers
+    (faster than gathering rows)."""
     vt = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64).T)
     f = np.asarray(faces, dtype=np.int64)
     f0, f1, f2 = f[:, 0], f[:, 1], f[:, 2]
@@ -51,14 +53,14 @@ def _cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m, 3) unit normals of each triangle (zero for degenerate triangles)."""
-    n = _cross(vertices, faces)
+    n = face_cross(vertices, faces)
     ln = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) unit vertex normals: area-weighted sum of adjacent face normals."""
-    n = _cross(vertices, faces)  # length = 2 * area, so the sum is area weighted
+    n = face_cross(vertices, faces)  # length = 2 * area, so the sum is area weighted
     nv = len(vertices)
     idx = np.asarray(faces, dtype=np.int64).T.ravel()  # corner 0 of every face, then 1, 2
     out = np.empty((nv, 3))

@@ -33,7 +33,7 @@ import warnings
 import numpy as np
 import scipy.sparse as sp
 
-from .geometry import SurfaceLocator
+from .geometry import SurfaceLocator, face_cross
 from .mesh import Mesh
 from .smoothing import umbrella_operator
 
@@ -65,22 +65,6 @@ def _touching(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return mask[faces[:, 0]] | mask[faces[:, 1]] | mask[faces[:, 2]]
 
 
-def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m, 3) un-normalized face normals (twice the area), component by component (gathers of
-    single coordinates, which are faster than gathers of rows)."""
-    vt = np.ascontiguousarray(np.asarray(vertices).T)
-    f0, f1, f2 = faces[:, 0], faces[:, 1], faces[:, 2]
-    x, y, z = vt[0], vt[1], vt[2]
-    x0, y0, z0 = x[f0], y[f0], z[f0]
-    e1x, e1y, e1z = x[f1] - x0, y[f1] - y0, z[f1] - z0
-    e2x, e2y, e2z = x[f2] - x0, y[f2] - y0, z[f2] - z0
-    fn = np.empty((len(faces), 3))
-    fn[:, 0] = e1y * e2z - e1z * e2y
-    fn[:, 1] = e1z * e2x - e1x * e2z
-    fn[:, 2] = e1x * e2y - e1y * e2x
-    return fn
-
-
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) area-weighted unit vertex normals (bincount instead of ``np.add.at``)."""
     return _vertex_normals_of(vertices, faces, len(vertices))
@@ -102,7 +86,7 @@ def _update_vertex_normals(normals: np.ndarray, vertices: np.ndarray, faces: np.
 
 
 def _vertex_normals_of(vertices: np.ndarray, faces: np.ndarray, n: int) -> np.ndarray:
-    fn = _face_cross(vertices, faces)
+    fn = face_cross(vertices, faces)
     idx = faces.T.ravel()
     out = np.empty((n, 3))
     for k in range(3):
@@ -417,7 +401,7 @@ def _flip_candidates(mesh: Mesh, reference_normals: np.ndarray, min_cos: float =
     mean = np.empty((len(f), 3))
     for k in range(3):  # per coordinate: cheaper gathers, the same sums
         mean[:, k] = rt[k][c0] + rt[k][c1] + rt[k][c2]
-    fn = _face_cross(mesh.vertices, f)
+    fn = face_cross(mesh.vertices, f)
     dot = np.einsum("ij,ij->i", fn, mean)
     # cos < min_cos  <=>  dot < min_cos |fn| |mean| (degenerate faces are candidates)
     lim = min_cos * np.sqrt(np.einsum("ij,ij->i", fn, fn) * np.einsum("ij,ij->i", mean, mean))
