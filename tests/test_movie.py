@@ -85,6 +85,10 @@ def test_config_loads_and_resolves_paths(movie_dir):
      "wrapping.options.moebius.pattern"),
     ("[wrapping.options.moebius]\npattern_iterations = 0\n",
      "wrapping.options.moebius.pattern_iterations"),
+    ("[wrapping.options.moebius]\npattern_start = 'keyframe'\n",
+     "wrapping.options.moebius.pattern_start"),
+    ("[wrapping.options.shrinkwrap]\npattern_intensity = 'local'\n",
+     "wrapping.options.shrinkwrap.pattern_intensity"),
 ])
 def test_config_errors_name_the_field(movie_dir, extra, field):
     p = _toml(movie_dir, BASE + extra)
@@ -315,5 +319,18 @@ def test_moebius_frames_align_to_the_keyframe_pattern(tmp_path):
         assert all(("pattern" in f["step"]) == (pattern != "none") for f in res.frames[1:])
         w = [read_mesh(cfg.output / "meshes" / f"frame_{t:04d}.obj") for t in cfg.times]
         figures[pattern] = np.percentile(correspondence_error(w, mv)[1:], 95)
+        if pattern == "keyframe":
+            # frame 1 starts from its own wrap (its neighbour is the keyframe), the later ones
+            # from the correction their neighbour needed
+            starts = [f["step"]["pattern"].get("start") for f in res.frames[1:]]
+            assert starts == [None, "neighbour", "neighbour"]
+            # resumable: nothing redone, and a frame redone gives the same wrap
+            again = run_movie(cfg, workers=1, progress=False, report=False)
+            assert again.skipped["wrap"] == cfg.times and not again.done["wrap"]
+            (cfg.output / "meshes" / "frame_0002.obj").unlink()
+            again = run_movie(cfg, workers=1, progress=False, report=False)
+            assert again.done["wrap"] == [2]
+            np.testing.assert_allclose(read_mesh(cfg.output / "meshes" / "frame_0002.obj")
+                                       .vertices, w[2].vertices, atol=1e-9)
     # measured: p95 correspondence error 2.07 -> 0.70 µm
     assert figures["keyframe"] < 0.5 * figures["none"]

@@ -28,8 +28,10 @@ def test_align_to_pattern_recovers_motion_along_the_surface(turning_sphere):
     out, rep = align_to_pattern(start, vols[1], key, vols[0], target)
     err1 = np.linalg.norm(out.vertices - truth, axis=1)
     assert np.median(err0) > 0.85  # measured 0.91 µm
-    assert np.median(err1) < 0.1  # measured 0.048 µm
-    assert err1.max() < 0.3  # measured 0.18 µm
+    # measured 0.081 / 0.19 µm (one gain per channel: 0.048 / 0.18 µm; the local gains
+    # take a little of the spots' own contrast for brightness)
+    assert np.median(err1) < 0.1
+    assert err1.max() < 0.3
     assert rep["residual_end"] < rep["residual_start"]
     assert np.array_equal(out.faces, key.faces)
     # still on the target surface
@@ -46,3 +48,48 @@ def test_align_to_pattern_keeps_still_where_nothing_moved(turning_sphere):
     assert np.linalg.norm(out.vertices - key.vertices, axis=1).max() < 0.05
     with pytest.raises(ValueError, match="same vertices and faces"):
         align_to_pattern(key, vol, mv.meshes[1], vol, key)
+
+
+def test_align_to_pattern_takes_a_brightness_gradient_for_brightness(turning_sphere):
+    # the same image, 60% brighter on one side than on the other (a compressed fluorescent
+    # sheet, uneven bleaching): nothing moved, so nothing may slide
+    mv = turning_sphere
+    key = mv.meshes[0]
+    vs = tuple(mv.voxel_size)
+    data = mv.volumes[0]
+    x = np.arange(data.shape[3], dtype=np.float32)
+    ramp = 1.0 + 0.6 * (x - x.mean()) / np.ptp(x)
+    bright = Volume(data * ramp[None, None, None, :], vs)
+    ref = Volume(data, vs)
+    moved = {}
+    for name, ell in (("local", 8.0), ("global", None)):
+        out, rep = align_to_pattern(key, bright, key, ref, key, intensity_smoothness=ell)
+        moved[name] = np.linalg.norm(out.vertices - key.vertices, axis=1)
+    lo, hi = align_to_pattern(key, bright, key, ref, key)[1]["gain_range"]
+    assert lo < 0.9 and hi > 1.1  # the local gain follows the ramp
+    # measured: slide median 0.007 / max 0.012 µm with local gains (0.83-1.30), median
+    # 0.056 / max 0.28 µm with one gain per channel
+    assert np.median(moved["local"]) < 0.5 * np.median(moved["global"])
+    assert moved["local"].max() < 0.1
+
+
+def test_carry_alignment_moves_a_wrap_by_its_neighbours_correction(turning_sphere):
+    from tissuecarto.stabilize import carry_alignment
+
+    mv = turning_sphere
+    key = mv.meshes[0]
+    mat = mv.material_points(key.vertices, 0)
+    target = mv.reference_mesh(1)
+    unaligned = key.with_vertices(mv.positions(mat, 0))
+    aligned = key.with_vertices(mv.positions(mat, 1))  # what the pattern says
+    # this frame's surface is where the neighbour's was (the sphere only turns), so carrying
+    # the neighbour's correction over lands on the material
+    out = carry_alignment(aligned, unaligned, unaligned, target)
+    err = np.linalg.norm(out.vertices - aligned.vertices, axis=1)
+    assert err.max() < 0.05  # measured 0.006 µm (the sphere's facets)
+    assert np.array_equal(out.faces, key.faces)
+    # no correction: the wrap stays where it is
+    same = carry_alignment(unaligned, unaligned, aligned, target)
+    assert np.linalg.norm(same.vertices - aligned.vertices, axis=1).max() < 0.05
+    with pytest.raises(ValueError, match="same faces"):
+        carry_alignment(aligned, mv.meshes[1], unaligned, target)

@@ -32,11 +32,18 @@ Example (paths are relative to the TOML file's folder)::
     # pattern = "previous"                 # previous | keyframe | none: slide each wrap
                                            # along the surface until the image matches that
                                            # frame's (the surfaces alone leave it undetermined)
-    # pattern_smoothness = 16.0            # µm: how smooth that sliding is
+    # pattern_smoothness = 16.0            # µm: how smooth that sliding is (moebius: 12)
     # pattern_iterations = 3               # Gauss-Newton rounds of it
+    # pattern_intensity = 8.0              # µm | "global": brightness may change along the
+                                           # tissue over this length (local gain and offset
+                                           # solved with the sliding), or only as a whole
     # [wrapping.options.moebius]
     # pattern = "keyframe"                 # keyframe | none: the same, to the keyframe's
                                            # image (6 rounds by default)
+    # pattern_start = "neighbour"          # neighbour | wrap: start from the correction the
+                                           # frame next to it (towards the keyframe) needed
+                                           # (frames aligned in turn), or from its own wrap
+                                           # (frames independent, in parallel)
 
     [projection]
     grid = 512                             # UV grid steps per side
@@ -409,7 +416,7 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
         if pat is not False and pat not in allowed:
             raise ConfigError(f"{origin}wrapping.options.{name}.pattern: expected "
                               f"{' or '.join(repr(a) for a in allowed)}, got {pat!r}")
-        sm = o.get("pattern_smoothness", 16.0)
+        sm = o.get("pattern_smoothness", 12.0)
         if isinstance(sm, bool) or not isinstance(sm, (int, float)) or not sm > 0:
             raise ConfigError(f"{origin}wrapping.options.{name}.pattern_smoothness: expected a "
                               f"length in µm > 0, got {sm!r}")
@@ -417,6 +424,15 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
         if isinstance(it, bool) or not isinstance(it, int) or it < 1:
             raise ConfigError(f"{origin}wrapping.options.{name}.pattern_iterations: expected an "
                               f"integer >= 1, got {it!r}")
+        gi = o.get("pattern_intensity", 8.0)
+        if gi != "global" and (isinstance(gi, bool) or not isinstance(gi, (int, float))
+                               or not gi > 0):
+            raise ConfigError(f"{origin}wrapping.options.{name}.pattern_intensity: expected a "
+                              f"length in µm > 0 or \"global\", got {gi!r}")
+    st = opts.get("moebius", {}).get("pattern_start", "neighbour")
+    if st not in ("neighbour", "wrap"):
+        raise ConfigError(f"{origin}wrapping.options.moebius.pattern_start: expected "
+                          f"'neighbour' or 'wrap', got {st!r}")
     wr.finish()
 
     # ---- projection

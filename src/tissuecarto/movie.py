@@ -21,7 +21,9 @@ keyframes carry a UV map, every mesh overlaps its volume, channels exist), then
    "keyframe" | "none"`` and ``pattern_smoothness`` in µm under
    ``[wrapping.options.shrinkwrap]``; ``moebius`` frames are aligned to the keyframe's image
    pattern in the same way, ``pattern = "keyframe" | "none"`` under
-   ``[wrapping.options.moebius]``, so they stay independent). ``auto`` tries
+   ``[wrapping.options.moebius]``: their wraps are independent and parallel, their
+   alignments by default run in turn, each starting from the correction its neighbour
+   needed, ``pattern_start = "neighbour" | "wrap"``, see :func:`pattern_start`). ``auto`` tries
    ``fixed, rigid, shrinkwrap, moebius`` in that order and keeps the first whose fidelity
    (p95 distance in µm, both ways) is within ``fidelity_threshold``, else the best one;
 2. **projects** each frame's volume onto its wrapped mesh (independent, parallel: local worker
@@ -77,6 +79,7 @@ from .io.atomic import atomic_path, atomic_write_text
 from .mesh import Mesh
 
 __all__ = [
+    "align_frame",
     "MovieOverlapWarning",
     "MovieRun",
     "plan_sources",
@@ -84,6 +87,7 @@ __all__ = [
     "project_frame",
     "run",
     "run_movie",
+    "pattern_start",
     "wrap_frame",
 ]
 
@@ -269,12 +273,32 @@ def _step_options(step: Callable, regime: str, options: dict) -> dict:
     return opts
 
 
-_MOVIE_OPTIONS = ("relax", "pattern", "pattern_smoothness", "pattern_iterations")
-# per regime: the default pattern reference, the references allowed, Gauss-Newton rounds
-# (a Moebius frame starts further from its reference, the keyframe, than a chained frame from
-# the previous one)
-PATTERN_CHOICES = {"shrinkwrap": ("previous", ("previous", "keyframe", "none"), 3),
-                   "moebius": ("keyframe", ("keyframe", "none"), 6)}
+_MOVIE_OPTIONS = ("relax", "pattern", "pattern_smoothness", "pattern_iterations",
+                  "pattern_start", "pattern_intensity")
+# per regime: the default pattern reference, the references allowed, Gauss-Newton rounds and
+# smoothness (µm). A Moebius frame starts further from its reference, the keyframe, than a
+# chained frame from the previous one, and what is left to correct (where the deformation is
+# far from conformal, a constriction) is more local: benchmarks/bench_movie.py, large-moebius:
+# max drift 3.01 px with 16 µm, 2.49 px with 12 µm
+PATTERN_CHOICES = {"shrinkwrap": ("previous", ("previous", "keyframe", "none"), 3, 16.0),
+                   "moebius": ("keyframe", ("keyframe", "none"), 6, 12.0)}
+
+
+PATTERN_STARTS = ("neighbour", "wrap")
+
+
+def pattern_start(options: dict) -> str:
+    """Where a Moebius frame's alignment to the keyframe's pattern starts: ``"neighbour"``
+    (default): its wrap moved by the correction the neighbouring frame (on the way from the
+    keyframe) needed, :func:`tissuecarto.stabilize.carry_alignment`, so each frame starts
+    close to its answer and the alignments run one after another; ``"wrap"``: its own wrap,
+    so frames stay independent (in parallel), but a frame far from its keyframe may start
+    outside the capture range of the pattern."""
+    kind = str(options.get("moebius", {}).get("pattern_start", PATTERN_STARTS[0]))
+    if kind not in PATTERN_STARTS:
+        raise ValueError(f"wrapping.options.moebius.pattern_start: expected "
+                         f"{' or '.join(repr(a) for a in PATTERN_STARTS)}, got {kind!r}")
+    return kind
 
 
 def _options_regime(regime: str) -> str | None:
@@ -290,7 +314,7 @@ def pattern_reference(options: dict, regime: str) -> str:
     name = _options_regime(regime)
     if name is None:
         return "none"
-    default, allowed, _ = PATTERN_CHOICES[name]
+    default, allowed = PATTERN_CHOICES[name][:2]
     kind = options.get(name, {}).get("pattern", default)
     kind = "none" if kind in (None, False) else str(kind)
     if kind not in allowed:
@@ -474,9 +498,11 @@ def _relax(mesh: Mesh, extra: dict, start: Mesh, keyframe: Mesh, target: Mesh, o
 
 
 def _align_pattern(mesh: Mesh, extra: dict, target: Mesh, options: dict,
-                   pattern: tuple | None, regime: str = "shrinkwrap") -> tuple[Mesh, dict]:
+                   pattern: tuple | None, regime: str = "shrinkwrap",
+                   start: Mesh | None = None) -> tuple[Mesh, dict]:
     """A regime's pattern stabilization (see :func:`_run_regime`), with the options of
-    ``[wrapping.options.<regime>]`` (``auto``: the shrinkwrap ones)."""
+    ``[wrapping.options.<regime>]`` (``auto``: the shrinkwrap ones); from ``start`` (same
+    connectivity) instead of ``mesh`` when given."""
     if pattern is None:
         return mesh, extra
     volume, ref_mesh, ref_volume = pattern
@@ -487,10 +513,15 @@ def _align_pattern(mesh: Mesh, extra: dict, target: Mesh, options: dict,
 
     name = _options_regime(regime) or "shrinkwrap"
     opts = options.get(name, {})
-    kw = {"iterations": int(opts.get("pattern_iterations", PATTERN_CHOICES[name][2]))}
-    if "pattern_smoothness" in opts:
-        kw["smoothness"] = float(opts["pattern_smoothness"])
-    aligned, rep = align_to_pattern(mesh, volume, ref_mesh, ref_volume, target, **kw)
+    kw = {"iterations": int(opts.get("pattern_iterations", PATTERN_CHOICES[name][2])),
+          "smoothness": float(opts.get("pattern_smoothness", PATTERN_CHOICES[name][3]))}
+    if "pattern_intensity" in opts:
+        kw["intensity_smoothness"] = (None if opts["pattern_intensity"] == "global"
+                                      else float(opts["pattern_intensity"]))
+    aligned, rep = align_to_pattern(mesh if start is None else start, volume, ref_mesh,
+                                    ref_volume, target, **kw)
+    if start is not None:
+        rep = dict(rep, start="neighbour")
     return aligned, dict(extra, pattern=rep)
 
 
@@ -529,7 +560,7 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
         (both ways, µm), ``flipped_uv``, ``distortion`` (log2 area ratio to the keyframe:
         median and p95 of its absolute value), ``seconds``, ``step`` (the step's own report).
     """
-    from .metrics import area_distortion, fidelity, flipped_uv_triangles
+    from .metrics import fidelity
 
     options = options or {}
     candidates = list(AUTO_ORDER) if regime == "auto" else [regime]
@@ -547,14 +578,30 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
         if score <= threshold:
             break
     r, wrapped, score, fid, extra = best  # type: ignore[misc]
-    if pattern is not None and (r != "moebius" or regime == "moebius"):
-        # the surfaces leave the tangential part of a non-rigid motion undetermined (and a
-        # chain adds that error up); the image pattern does not. (An auto frame that fell
-        # back to Moebius has the previous frame, not the keyframe, as its reference.)
-        wrapped, extra = _align_pattern(wrapped, extra, target, options, pattern, regime)
-        if "pattern" in extra:
-            fid = fidelity(wrapped, target).as_dict()
-            score = _fidelity_score(fid)
+    align = pattern is not None and (r != "moebius" or regime == "moebius")
+    # the surfaces leave the tangential part of a non-rigid motion undetermined (and a chain
+    # adds that error up); the image pattern does not. (An auto frame that fell back to
+    # Moebius has the previous frame, not the keyframe, as its reference.)
+    wrapped, report = _frame_report(wrapped, extra, r, target, keyframe, options,
+                                    pattern if align else None, regime, fid, t0)
+    if regime == "auto":
+        report["tried"] = tried
+    return wrapped, report
+
+
+def _frame_report(wrapped: Mesh, extra: dict, r: str, target: Mesh, keyframe: Mesh,
+                  options: dict, pattern: tuple | None, regime: str, fid: dict | None,
+                  t0: float, start: Mesh | None = None) -> tuple[Mesh, dict]:
+    """The end of :func:`wrap_frame`: the pattern alignment (from ``start`` if given), then
+    the frame's measures and report."""
+    from .metrics import area_distortion, fidelity, flipped_uv_triangles
+
+    if pattern is not None:
+        wrapped, extra = _align_pattern(wrapped, extra, target, options, pattern, regime,
+                                        start)
+    if fid is None or "pattern" in extra:
+        fid = fidelity(wrapped, target).as_dict()
+    score = _fidelity_score(fid)
     wrapped = wrapped.replace(uv=keyframe.uv, uv_faces=keyframe.uv_faces) \
         if wrapped.uv is None else wrapped
     distortion = None  # a step that refined the mesh has no face-to-face reference
@@ -569,9 +616,40 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
               "flipped_uv": int(np.count_nonzero(flipped_uv_triangles(wrapped))),
               "distortion": distortion, "n_vertices": int(wrapped.n_vertices),
               "seconds": time.perf_counter() - t0, "step": _jsonable(extra)}
-    if regime == "auto":
-        report["tried"] = tried
     return wrapped, report
+
+
+def align_frame(wrapped: Mesh, report: dict, target: Mesh, keyframe: Mesh, options: dict,
+                pattern: tuple, start: Mesh | None = None) -> tuple[Mesh, dict]:
+    """The pattern alignment of a frame already wrapped by :func:`wrap_frame` without one
+    (a Moebius frame whose alignment starts from its neighbour's, see :func:`pattern_start`).
+
+    Parameters
+    ----------
+    wrapped : Mesh
+        The frame's wrap.
+    report : dict
+        Its report from :func:`wrap_frame`.
+    target : Mesh
+        The frame's surface.
+    keyframe : Mesh
+    options : dict
+        Regime name -> options.
+    pattern : (Volume, Mesh, Volume)
+        As for :func:`wrap_frame`.
+    start : Mesh, optional
+        Where the alignment starts (default: ``wrapped``).
+
+    Returns
+    -------
+    mesh, report
+        As :func:`wrap_frame` returns them; the seconds add up both steps.
+    """
+    t0 = time.perf_counter() - float(report.get("seconds") or 0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return _frame_report(wrapped, dict(report.get("step") or {}), report["regime"],
+                             target, keyframe, options, pattern, "moebius", None, t0, start)
 
 
 def _read_pattern_volume(path: str, axes: str | None, voxel_size, channels: list):
@@ -748,6 +826,16 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
     wrap_reports: dict[int, dict] = {}
     wrap_hash: dict[int, str] = {}
 
+    # Moebius frames whose alignment to the keyframe's pattern starts from the neighbouring
+    # frame's (see pattern_start): frame -> that neighbour (on the way from the keyframe)
+    pos = {t: i for i, t in enumerate(cfg.times)}
+    warm: dict[int, int] = {}
+    if pattern_start(cfg.options) == "neighbour":
+        for t, f in frames.items():
+            if (f.regime == "moebius" and t != f.keyframe
+                    and pattern_reference(cfg.options, "moebius") == "keyframe"):
+                warm[t] = cfg.times[pos[t] - (1 if f.keyframe < t else -1)]
+
     def whash(t: int) -> str:
         if t not in wrap_hash:
             f = frames[t]
@@ -763,6 +851,8 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
             pat = None if t == f.keyframe else pattern_inputs(t)
             if pat is not None:  # the wrap depends on the images too
                 key["pattern"] = pat
+                if t in warm:  # and on the neighbour its alignment starts from
+                    key["pattern_from"] = whash(warm[t]) if warm[t] in warm else None
             wrap_hash[t] = _hash(key)
         return wrap_hash[t]
 
@@ -789,7 +879,7 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
         if t not in volumes:
             v = _read_pattern_volume(str(frames[t].image_path), cfg.axes, cfg.voxel_size,
                                      list(cfg.channels))
-            while len(volumes) >= 2:
+            while len(volumes) >= 3:  # this frame, its reference, the keyframe
                 volumes.pop(next(iter(volumes)))
             volumes[t] = v
         return volumes[t]
@@ -845,11 +935,15 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
                                             "seconds": 0.0})
             done["wrap"].append(t)
             bar.update()
-        # independent frames (start from the keyframe) in parallel
+        # independent frames (start from the keyframe) in parallel; the warm-started Moebius
+        # frames without their alignment, and with them the neighbours they start from whose
+        # own wraps were loaded (their unaligned wraps are needed again)
         indep = [t for t in todo if t not in wrapped and frames[t].source is None]
+        need = {warm[t] for t in indep if t in warm and warm[t] in warm} - set(indep)
+        indep += sorted(need)
 
         def pattern_spec(t: int) -> dict | None:  # read in the worker (see _wrap_task)
-            if pattern_inputs(t) is None:
+            if pattern_inputs(t) is None or t in warm:
                 return None
             return {"image": str(frames[t].image_path),
                     "reference_image": str(frames[frames[t].keyframe].image_path),
@@ -859,12 +953,44 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
         tasks = [(pre.keyframes[frames[t].keyframe], pre.meshes[t],
                   pre.keyframes[frames[t].keyframe], frames[t].regime, cfg.options,
                   cfg.fidelity_threshold, cfg.register, pattern_spec(t)) for t in indep]
+        unaligned: dict[int, tuple[Mesh, dict]] = {}
         for i, (mesh, rep) in executor.run(_wrap_task, tasks):
-            save_wrap(indep[i], mesh, rep)
-            done["wrap"].append(indep[i])
+            t = indep[i]
+            if t in warm:
+                unaligned[t] = (mesh, rep)
+                continue
+            save_wrap(t, mesh, rep)
+            done["wrap"].append(t)
+            bar.update()
+        # warm-started alignments, walking away from the keyframe
+        from .stabilize import carry_alignment, pattern_mismatch
+
+        for t in sorted((t for t in unaligned if t not in need),
+                        key=lambda t: abs(pos[t] - pos[frames[t].keyframe])):
+            f, (mesh, rep) = frames[t], unaligned[t]
+            start, n = None, warm[t]
+            if n in unaligned and n in wrapped:
+                same = [np.array_equal(m.faces, mesh.faces) for m in (wrapped[n],
+                                                                       unaligned[n][0])]
+                if all(same):
+                    start = carry_alignment(wrapped[n], unaligned[n][0], mesh, pre.meshes[t])
+            pat = pattern_args(t)
+            if start is not None:
+                # the neighbour's correction carried over is only as good as the two frames'
+                # wraps agree; where they do not (one registered from another start), the
+                # frame's own wrap may match the keyframe's pattern better
+                own = pattern_mismatch(mesh, pat[0], pat[1], pat[2])
+                carried = pattern_mismatch(start, pat[0], pat[1], pat[2])
+                rep = dict(rep, step=dict(rep.get("step") or {}, pattern_start_mismatch={
+                    "own": own, "neighbour": carried}))
+                if not carried < own:
+                    start = None
+            mesh, rep = align_frame(mesh, rep, pre.meshes[t], pre.keyframes[f.keyframe],
+                                    cfg.options, pat, start)
+            save_wrap(t, mesh, rep)
+            done["wrap"].append(t)
             bar.update()
         # chained frames, walking away from the keyframe
-        pos = {t: i for i, t in enumerate(cfg.times)}
         chained = sorted([t for t in todo if t not in wrapped],
                          key=lambda t: abs(pos[t] - pos[frames[t].keyframe]))
         for t in chained:

@@ -13,7 +13,17 @@ the volume's gradient projected onto the tangent planes; a membrane smoothness t
 ``smoothness`` µm and a weak pull towards the start keep it well posed where the image has no
 texture), then projects the vertices back onto the target. Each channel is normalized (an
 affine intensity match to the reference, then its spread), so bleaching or a different gain
-between frames does not bias the result.
+between frames does not bias the result; and the brightness may also change along the tissue
+(a fluorescent sheet that is compressed at a constriction gets brighter where the rest, which
+grows, gets dimmer): a local gain and offset per channel, smooth over
+``intensity_smoothness`` µm, are solved for with the displacement, so that such a brightness
+gradient is not taken for motion. (On a synthetic egg with a deep constriction aligned from
+its true correspondence to the keyframe's image, benchmarks' ``large`` preset: max
+correspondence error 1.22 µm with one gain per channel, 0.28 µm with the local ones.)
+
+A frame far from its reference (the keyframe of a Moebius regime, nine frames away) may start
+outside the capture range of the pattern (a stripe pattern: half its period).
+:func:`carry_alignment` starts it from the correction its neighbour needed instead.
 """
 
 from __future__ import annotations
@@ -26,7 +36,7 @@ from .geometry import SurfaceLocator, cotangent_laplacian, face_normals, vertex_
 from .linsolve import solve_spd
 from .mesh import Mesh
 
-__all__ = ["align_to_pattern"]
+__all__ = ["align_to_pattern", "carry_alignment", "pattern_mismatch"]
 
 # barycentric sample points per triangle: centroid, edge midpoints, and one inner point
 # towards each corner (7 points, ~0.4 edge lengths apart)
@@ -86,10 +96,86 @@ def _tangent_frames(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     return t1, np.cross(nv, t1)
 
 
+def carry_alignment(aligned: Mesh, unaligned: Mesh, wrap: Mesh, target: Mesh,
+                    locator: SurfaceLocator | None = None) -> Mesh:
+    """Where a neighbouring frame's pattern alignment would put this frame's wrap.
+
+    ``unaligned`` and ``wrap`` are two frames' wraps from the same keyframe (same
+    connectivity): together they map the neighbour's surface onto this one, a point at
+    barycentric coordinates ``b`` of face ``f`` of ``unaligned`` to the same ``(f, b)`` of
+    ``wrap``. ``aligned`` is the neighbour's wrap after :func:`align_to_pattern`; each of its
+    vertices is located on ``unaligned`` and carried over by that map, then projected onto
+    ``target``. The result is this frame's wrap with the neighbour's correction applied: a
+    start for this frame's own alignment that is as far from the answer as the correction
+    changes between the two frames, not as far as the whole correction.
+
+    Parameters
+    ----------
+    aligned, unaligned : Mesh
+        The neighbour's wrap after and before its alignment (same connectivity).
+    wrap : Mesh
+        This frame's wrap (same connectivity).
+    target : Mesh
+        This frame's surface.
+    locator : SurfaceLocator, optional
+        Of ``target``, if already built.
+
+    Returns
+    -------
+    Mesh
+        ``wrap`` with its vertices moved (same faces and UV map).
+    """
+    faces = np.asarray(wrap.faces)
+    if not (np.array_equal(np.asarray(aligned.faces), faces)
+            and np.array_equal(np.asarray(unaligned.faces), faces)):
+        raise ValueError("carry_alignment: the three wraps need the same faces")
+    _, face, _, bary = SurfaceLocator(unaligned.vertices, faces).query(
+        np.asarray(aligned.vertices, dtype=np.float64))
+    pts = np.einsum("nk,nkd->nd", np.asarray(bary),
+                    np.asarray(wrap.vertices, dtype=np.float64)[faces[np.asarray(face)]])
+    loc = locator or SurfaceLocator(target.vertices, target.faces)
+    _, _, pts, _ = loc.query(pts)
+    return wrap.replace(vertices=pts)
+
+
+def pattern_mismatch(mesh: Mesh, volume, reference: Mesh, reference_volume,
+                     sigma: float = 1.0) -> float:
+    """How badly the image on ``mesh`` matches the reference's on ``reference``, point for
+    point: the RMS of the intensity differences at the sample points of
+    :func:`align_to_pattern`, each channel matched by one gain and offset and divided by the
+    reference's spread (0: identical; about 1.4 for unrelated patterns). Compares two
+    candidate wraps of the same frame."""
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    B = _sample_matrix(faces, len(mesh.vertices))
+    J = _sample(*_channels(reference_volume, sigma), B @ np.asarray(reference.vertices, float))
+    I = _sample(*_channels(volume, sigma), B @ np.asarray(mesh.vertices, float))
+    total, count = 0.0, 0
+    for c in range(len(J)):
+        ok = np.isfinite(J[c]) & np.isfinite(I[c])
+        if ok.sum() < 2:
+            continue
+        j, i = J[c][ok], I[c][ok]
+        sj, si = float(np.std(j)), float(np.std(i))
+        if sj == 0 or si == 0:
+            continue
+        r = (sj / si * (i - i.mean()) - (j - j.mean())) / sj
+        total += float((r ** 2).sum())
+        count += int(ok.sum())
+    return float(np.sqrt(total / count)) if count else float("inf")
+
+
+def _interleave(n: int, k: int) -> sp.csr_matrix:
+    """(n * k, n * k) permutation from block order (unknown ``j`` of vertex ``v`` at
+    ``j * n + v``) to vertex order (at ``v * k + j``)."""
+    v, j = np.meshgrid(np.arange(n), np.arange(k), indexing="ij")
+    return sp.csr_matrix((np.ones(n * k), ((v * k + j).ravel(), (j * n + v).ravel())),
+                         shape=(n * k, n * k))
+
+
 def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, target: Mesh,
                      smoothness: float = 16.0, iterations: int = 3, sigma: float = 1.0,
-                     anchor: float = 1e-3, locator: SurfaceLocator | None = None
-                     ) -> tuple[Mesh, dict]:
+                     anchor: float = 1e-3, intensity_smoothness: float | None = 8.0,
+                     locator: SurfaceLocator | None = None) -> tuple[Mesh, dict]:
     """Slide ``mesh`` along ``target`` so that ``volume`` sampled on it matches
     ``reference_volume`` sampled on ``reference`` point for point.
 
@@ -118,6 +204,12 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
     anchor : float
         Pull towards the start, relative to the mean image term per vertex: holds the parts
         where the image has no texture.
+    intensity_smoothness : float or None
+        µm: the brightness of a tissue changes along it between frames (a fluorescent sheet
+        that is compressed gets brighter, one that grows dimmer; bleaching is uneven); the
+        local gain and offset of each channel are solved for with the displacement, as
+        fields on the surface smooth over this length, so that a brightness gradient is not
+        taken for motion. ``None``: one gain and offset per channel (the whole surface).
     locator : SurfaceLocator, optional
         Of ``target``, if already built.
 
@@ -127,7 +219,8 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
         The aligned wrap (same connectivity and UV map), on ``target``.
     report : dict
         ``moved_median``/``moved_max`` (µm), ``residual_start``/``residual_end`` (RMS of the
-        normalized intensity differences), ``iterations``, ``samples`` (used).
+        normalized intensity differences), ``iterations``, ``samples`` (used),
+        ``gain_range`` (the smallest and largest local gain relative to the global one).
     """
     faces = np.asarray(mesh.faces, dtype=np.int64)
     x0 = np.asarray(mesh.vertices, dtype=np.float64)
@@ -137,15 +230,17 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
     n = len(x0)
     loc = locator or SurfaceLocator(target.vertices, target.faces)
     B = _sample_matrix(faces, n)
+    Bc = B.tocoo()
     ref_ch, ref_inv, ref_org = _channels(reference_volume, sigma)
     cur_ch, cur_inv, cur_org = _channels(volume, sigma)
     if len(ref_ch) != len(cur_ch):
         raise ValueError("align_to_pattern: the two volumes need the same channels")
+    n_ch = len(ref_ch)
     J = _sample(ref_ch, ref_inv, ref_org, B @ np.asarray(reference.vertices, dtype=np.float64))
     # per channel: affine intensity match of this frame to the reference, then unit spread
     I0 = _sample(cur_ch, cur_inv, cur_org, B @ x0)
     gain, off, scale = [], [], []
-    for c in range(len(J)):
+    for c in range(n_ch):
         ok = np.isfinite(J[c]) & np.isfinite(I0[c])
         sj = float(np.std(J[c][ok])) if ok.any() else 0.0
         si = float(np.std(I0[c][ok])) if ok.any() else 0.0
@@ -154,66 +249,104 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
         off.append(float(np.mean(J[c][ok]) - a * np.mean(I0[c][ok])) if ok.any() else 0.0)
         scale.append(sj if sj > 0 else 1.0)
     gain, off, scale = (np.asarray(v)[:, None] for v in (gain, off, scale))
+    local = intensity_smoothness is not None
+    # unknowns per vertex: two tangential coordinates, then (gain, offset) per channel
+    k = 2 + 2 * n_ch if local else 2
+    P = _interleave(n, k)
 
     lap = -cotangent_laplacian(x0, faces)  # positive semi-definite
+    lap_mean = max(float(lap.diagonal().mean()), 1e-12)
     L3 = sp.kron(lap, sp.identity(3), format="csr")
     edges = x0[faces] - x0[np.roll(faces, 1, axis=1)]
     h = float(np.linalg.norm(edges, axis=2).mean())
     x = x0.copy()
+    # local gain (relative, around 1) and offset (in units of the reference's spread) per
+    # channel and vertex
+    lg = np.zeros((n_ch, n))
+    lo = np.zeros((n_ch, n))
     res_start = res_end = None
     fn0 = face_normals(x0, faces)
     used = 0
     for _ in range(int(iterations)):
         vals, grads = _sample(cur_ch, cur_inv, cur_org, B @ x, grad=True)
-        r = (gain * vals + off - J) / scale  # (c, k)
-        g = grads * (gain / scale)[:, :, None]  # (c, k, 3)
+        G = gain * (1.0 + (B @ lg.T).T) / scale  # (c, k): the local gain of each sample
+        r = G * vals + (off / scale + (B @ lo.T).T) - J / scale  # (c, k)
+        g = grads * G[:, :, None]  # (c, k, 3)
         ok = np.isfinite(r) & np.isfinite(g).all(axis=2)
         r = np.where(ok, r, 0.0)
         g = np.where(ok[:, :, None], g, 0.0)
+        vals = np.where(ok, vals, 0.0)
         used = int(ok.any(axis=0).sum())
         rms = float(np.sqrt((r ** 2).sum() / max(ok.sum(), 1)))
         res_start = rms if res_start is None else res_start
         res_end = rms
         t1, t2 = _tangent_frames(x, faces)
-        # Jacobian of the residuals w.r.t. the tangential coordinates (a1, a2) of each vertex
-        Bc = B.tocoo()
-        blocks = []
-        for c in range(len(r)):
+        # Jacobian of the residuals, columns in block order: a1 (n), a2 (n), then per channel
+        # local gain (n) and local offset (n)
+        rows, cols, data = [], [], []
+        for c in range(n_ch):
             gk = g[c][Bc.row]  # (nnz, 3)
-            d1 = Bc.data * np.einsum("ij,ij->i", gk, t1[Bc.col])
-            d2 = Bc.data * np.einsum("ij,ij->i", gk, t2[Bc.col])
-            blocks.append(sp.csr_matrix(
-                (np.concatenate([d1, d2]), (np.concatenate([Bc.row, Bc.row]),
-                                            np.concatenate([2 * Bc.col, 2 * Bc.col + 1]))),
-                shape=(B.shape[0], 2 * n)))
-        Jd = sp.vstack(blocks).tocsr()
+            rr = Bc.row + c * B.shape[0]
+            rows += [rr, rr]
+            cols += [Bc.col, Bc.col + n]
+            data += [Bc.data * np.einsum("ij,ij->i", gk, t1[Bc.col]),
+                     Bc.data * np.einsum("ij,ij->i", gk, t2[Bc.col])]
+            if local:
+                w = ok[c][Bc.row]
+                rows += [rr, rr]
+                cols += [Bc.col + (2 + 2 * c) * n, Bc.col + (3 + 2 * c) * n]
+                data += [Bc.data * (gain[c, 0] / scale[c, 0]) * vals[c][Bc.row] * w,
+                         Bc.data * w]
+        Jd = sp.csr_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(n_ch * B.shape[0], k * n))
         H = (Jd.T @ Jd).tocsr()
-        data_scale = max(float(H.diagonal().mean()), 1e-12)
-        lam = data_scale * (float(smoothness) / h) ** 2 / max(float(lap.diagonal().mean()), 1e-12)
-        mu = anchor * data_scale
+        hd = H.diagonal()
+        tan_scale = max(float(hd[:2 * n].mean()), 1e-12)
+        lam = tan_scale * (float(smoothness) / h) ** 2 / lap_mean
+        mu = anchor * tan_scale
         vi = np.repeat(np.arange(n), 3)  # vertex of each coordinate
         Tm = sp.csr_matrix((np.concatenate([t1.ravel(), t2.ravel()]),
-                            (np.tile(np.arange(3 * n), 2), np.concatenate([2 * vi, 2 * vi + 1]))),
-                           shape=(3 * n, 2 * n))
-        R = (Tm.T @ (lam * L3 + mu * sp.identity(3 * n)) @ Tm).tocsr()
+                            (np.tile(np.arange(3 * n), 2),
+                             np.concatenate([vi, vi + n]))), shape=(3 * n, 2 * n))
+        Rt = lam * L3 + mu * sp.identity(3 * n)
+        blocks_r = [(Tm.T @ Rt @ Tm).tocsr()]
         D = (x - x0).ravel()
-        rhs = -(Jd.T @ r.ravel()) - Tm.T @ ((lam * L3 + mu * sp.identity(3 * n)) @ D)
-        a = solve_spd(H + R, rhs, block=2)
-        step = (Tm @ a).reshape(n, 3)
+        rhs_r = [Tm.T @ (Rt @ D)]
+        if local:
+            for c in range(n_ch):
+                for j, field in ((2 + 2 * c, lg[c]), (3 + 2 * c, lo[c])):
+                    sc = max(float(hd[j * n:(j + 1) * n].mean()), 1e-12)
+                    lam_i = sc * (float(intensity_smoothness) / h) ** 2 / lap_mean
+                    Ri = (lam_i * lap + (anchor * sc) * sp.identity(n)).tocsr()
+                    blocks_r.append(Ri)
+                    rhs_r.append(Ri @ field)
+        R = sp.block_diag(blocks_r, format="csr")
+        rhs = -(Jd.T @ r.ravel()) - np.concatenate(rhs_r)
+        A = (P @ (H + R) @ P.T).tocsr()
+        sol = solve_spd(A, P @ rhs, block=k)
+        step_all = P.T @ sol
+        step = (Tm @ step_all[:2 * n]).reshape(n, 3)
+        dfield = step_all[2 * n:].reshape(-1, 2, n) if local else None
+        frac = 1.0
         for _half in range(4):  # no triangle may turn over
-            _, _, xn, _ = loc.query(x + step)
+            _, _, xn, _ = loc.query(x + frac * step)
             if (np.einsum("ij,ij->i", face_normals(xn, faces), fn0) > 0).all():
                 break
-            step *= 0.5
+            frac *= 0.5
         else:
             break
         x = xn
+        if local:
+            lg += frac * dfield[:, 0]
+            lo += frac * dfield[:, 1]
     vals = _sample(cur_ch, cur_inv, cur_org, B @ x)
-    r = (gain * vals + off - J) / scale
+    G = gain * (1.0 + (B @ lg.T).T) / scale
+    r = G * vals + (off / scale + (B @ lo.T).T) - J / scale
     if res_start is not None:
         res_end = float(np.sqrt(np.nanmean(r ** 2)))
     moved = np.linalg.norm(x - x0, axis=1)
     return mesh.replace(vertices=x), {
         "moved_median": float(np.median(moved)), "moved_max": float(moved.max()),
         "residual_start": res_start, "residual_end": res_end,
-        "iterations": int(iterations), "samples": used, "smoothness": float(smoothness)}
+        "iterations": int(iterations), "samples": used, "smoothness": float(smoothness),
+        "gain_range": (float(1.0 + lg.min()), float(1.0 + lg.max())) if local else (1.0, 1.0)}
