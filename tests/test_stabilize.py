@@ -61,11 +61,12 @@ def test_align_to_pattern_takes_a_brightness_gradient_for_brightness(turning_sph
     ramp = 1.0 + 0.6 * (x - x.mean()) / np.ptp(x)
     bright = Volume(data * ramp[None, None, None, :], vs)
     ref = Volume(data, vs)
-    moved = {}
+    moved, gains = {}, {}
     for name, ell in (("local", 8.0), ("global", None)):
         out, rep = align_to_pattern(key, bright, key, ref, key, intensity_smoothness=ell)
         moved[name] = np.linalg.norm(out.vertices - key.vertices, axis=1)
-    lo, hi = align_to_pattern(key, bright, key, ref, key)[1]["gain_range"]
+        gains[name] = rep["gain_range"]
+    lo, hi = gains["local"]
     assert lo < 0.9 and hi > 1.1  # the local gain follows the ramp
     # measured: slide median 0.007 / max 0.012 µm with local gains (0.83-1.30), median
     # 0.056 / max 0.28 µm with one gain per channel

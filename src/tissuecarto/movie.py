@@ -79,15 +79,15 @@ from .io.atomic import atomic_path, atomic_write_text
 from .mesh import Mesh
 
 __all__ = [
-    "align_frame",
     "MovieOverlapWarning",
     "MovieRun",
+    "align_frame",
+    "pattern_start",
     "plan_sources",
     "preflight",
     "project_frame",
     "run",
     "run_movie",
-    "pattern_start",
     "wrap_frame",
 ]
 
