@@ -12,7 +12,8 @@ are compared with the ground truth:
   pixels);
 * correspondence error: distance in µm between each wrapped vertex and its material point.
 
-Usage: ``python benchmarks/bench_movie.py [--frames 10] [--workers 2] [--cases a,b]``.
+Usage: ``python benchmarks/bench_movie.py [--frames 10] [--workers 2] [--cases a,b]
+[--seeds 0,1,2]``.
 """
 
 from __future__ import annotations
@@ -49,11 +50,12 @@ CASES = {
 }
 
 
-def run_case(name: str, frames: int, workers: int, grid: int, folder: Path) -> dict:
+def run_case(name: str, frames: int, workers: int, grid: int, folder: Path,
+             seed: int = 0) -> dict:
     shape, deformation, regime = CASES[name]
     t0 = time.perf_counter()
     mv = synthetic_movie(shape=shape, deformation=deformation, n_frames=frames,
-                         n_vertices=3000, seed=0)
+                         n_vertices=3000, seed=seed)
     t_gen = time.perf_counter() - t0
     toml = write_synthetic_movie(folder, movie=mv, regime=regime, grid=grid)
     cfg = load_config(toml)
@@ -73,7 +75,7 @@ def run_case(name: str, frames: int, workers: int, grid: int, folder: Path) -> d
     fid = max(max(f["fidelity"]["wrapped_to_target"]["p95"],
                   f["fidelity"]["target_to_wrapped"]["p95"]) for f in res.frames)
     return {
-        "case": name, "frames": frames, "grid": grid, "regimes": regimes,
+        "case": name, "seed": seed, "frames": frames, "grid": grid, "regimes": regimes,
         "spots": len(mv.spots), "well_mapped_spots": int(ok.sum()),
         "drift_all_px": d_all.as_dict(), "drift_well_mapped_px": d_ok.as_dict(),
         "corr_err_um": {"median": float(np.median(err[1:])),
@@ -95,17 +97,20 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--grid", type=int, default=512)
     ap.add_argument("--cases", default=",".join(CASES))
+    ap.add_argument("--seeds", default="0", help="comma-separated movie seeds")
     ap.add_argument("--json", default=None, help="also write the results here")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     print(f"load: {os.getloadavg()[0]:.2f} (2 cores)")
     results = []
     with tempfile.TemporaryDirectory() as tmp:
-        for name in args.cases.split(","):
-            r = run_case(name, args.frames, args.workers, args.grid, Path(tmp) / name)
+        for name, seed in ((c, int(s)) for c in args.cases.split(",")
+                           for s in args.seeds.split(",")):
+            r = run_case(name, args.frames, args.workers, args.grid,
+                         Path(tmp) / f"{name}-{seed}", seed)
             results.append(r)
             da, dw, ce = r["drift_all_px"], r["drift_well_mapped_px"], r["corr_err_um"]
-            print(f"{name:28s} regimes={','.join(r['regimes'])}\n"
+            print(f"{name:28s} seed {seed} regimes={','.join(r['regimes'])}\n"
                   f"    drift px (grid {r['grid']}), well-mapped {r['well_mapped_spots']}/"
                   f"{r['spots']} spots: median {dw['median']:.2f}  p95 {dw['p95']:.2f}  "
                   f"max {dw['max']:.2f}\n"

@@ -320,10 +320,16 @@ def test_moebius_frames_align_to_the_keyframe_pattern(tmp_path):
         w = [read_mesh(cfg.output / "meshes" / f"frame_{t:04d}.obj") for t in cfg.times]
         figures[pattern] = np.percentile(correspondence_error(w, mv)[1:], 95)
         if pattern == "keyframe":
-            # frame 1 starts from its own wrap (its neighbour is the keyframe), the later ones
-            # from the correction their neighbour needed
-            starts = [f["step"]["pattern"].get("start") for f in res.frames[1:]]
-            assert starts == [None, "neighbour", "neighbour"]
+            # frame 1 starts from its own wrap (its neighbour is the keyframe); the later ones
+            # from the candidate (own wrap, the neighbour's correction carried over, the
+            # neighbour registered) whose image matches the keyframe's best
+            assert "pattern_start" not in res.frames[1]["step"]
+            for f in res.frames[2:]:
+                ps = f["step"]["pattern_start"]
+                assert set(ps["mismatch"]) == {"own", "carried", "registered"}
+                assert ps["mismatch"][ps["chosen"]] == min(ps["mismatch"].values())
+                assert (f["step"]["pattern"].get("start") == "neighbour") == (
+                    ps["chosen"] != "own")
             # resumable: nothing redone, and a frame redone gives the same wrap
             again = run_movie(cfg, workers=1, progress=False, report=False)
             assert again.skipped["wrap"] == cfg.times and not again.done["wrap"]

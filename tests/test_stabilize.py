@@ -94,3 +94,17 @@ def test_carry_alignment_moves_a_wrap_by_its_neighbours_correction(turning_spher
     assert np.linalg.norm(same.vertices - aligned.vertices, axis=1).max() < 0.05
     with pytest.raises(ValueError, match="same faces"):
         carry_alignment(aligned, mv.meshes[1], unaligned, target)
+
+
+def test_pattern_mismatch_ranks_wraps_by_how_well_the_images_agree(turning_sphere):
+    from tissuecarto.stabilize import pattern_mismatch
+
+    mv = turning_sphere
+    key = mv.meshes[0]
+    mat = mv.material_points(key.vertices, 0)
+    vols = [Volume(v, tuple(mv.voxel_size)) for v in mv.volumes]
+    assert pattern_mismatch(key, vols[0], key, vols[0]) < 1e-6
+    truth = key.with_vertices(mv.positions(mat, 1))
+    still = key.with_vertices(mv.positions(mat, 0))  # ~0.9 µm behind the turning material
+    good, bad = (pattern_mismatch(m, vols[1], key, vols[0]) for m in (truth, still))
+    assert good < 0.5 * bad  # measured 0.086 vs 0.355

@@ -619,6 +619,42 @@ def _frame_report(wrapped: Mesh, extra: dict, r: str, target: Mesh, keyframe: Me
     return wrapped, report
 
 
+def _alignment_start(own: Mesh, aligned: Mesh, unaligned: Mesh, target: Mesh,
+                     pattern: tuple) -> tuple[Mesh | None, dict]:
+    """Where a warm-started Moebius frame's alignment starts (see :func:`pattern_start`).
+
+    Candidates: the frame's own wrap ``own``; the neighbour's correction carried over by the
+    two frames' wraps (:func:`tissuecarto.stabilize.carry_alignment`), as good as those two
+    wraps agree; the neighbour's aligned wrap ``aligned`` registered (similarity) onto
+    ``target``, as good as the motion between the frames is rigid. The one whose image
+    matches the keyframe's best (:func:`tissuecarto.stabilize.pattern_mismatch`) is kept.
+
+    Returns
+    -------
+    start : Mesh or None
+        None: the frame's own wrap.
+    report : dict
+        ``chosen`` and each candidate's ``mismatch``.
+    """
+    from .registration import rigid_step
+    from .stabilize import carry_alignment, pattern_mismatch
+
+    volume, ref_mesh, ref_volume = pattern
+    cands: dict[str, Mesh] = {"own": own}
+    if all(np.array_equal(m.faces, own.faces) for m in (aligned, unaligned, ref_mesh)):
+        loc = SurfaceLocator(target.vertices, target.faces)
+        cands["carried"] = carry_alignment(aligned, unaligned, own, target, locator=loc)
+        try:
+            moved = rigid_step(aligned, target, scale=True)[0]
+            cands["registered"] = moved.with_vertices(loc.query(moved.vertices)[2])
+        except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - degenerate input
+            pass
+    mismatch = {k: pattern_mismatch(m, volume, ref_mesh, ref_volume) for k, m in cands.items()}
+    chosen = min(mismatch, key=lambda k: (mismatch[k], k != "own"))
+    return (None if chosen == "own" else cands[chosen]), {"chosen": chosen,
+                                                          "mismatch": mismatch}
+
+
 def align_frame(wrapped: Mesh, report: dict, target: Mesh, keyframe: Mesh, options: dict,
                 pattern: tuple, start: Mesh | None = None) -> tuple[Mesh, dict]:
     """The pattern alignment of a frame already wrapped by :func:`wrap_frame` without one
@@ -963,28 +999,15 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
             done["wrap"].append(t)
             bar.update()
         # warm-started alignments, walking away from the keyframe
-        from .stabilize import carry_alignment, pattern_mismatch
-
         for t in sorted((t for t in unaligned if t not in need),
                         key=lambda t: abs(pos[t] - pos[frames[t].keyframe])):
             f, (mesh, rep) = frames[t], unaligned[t]
-            start, n = None, warm[t]
+            n, pat = warm[t], pattern_args(t)
+            start, choice = None, None
             if n in unaligned and n in wrapped:
-                same = [np.array_equal(m.faces, mesh.faces) for m in (wrapped[n],
-                                                                       unaligned[n][0])]
-                if all(same):
-                    start = carry_alignment(wrapped[n], unaligned[n][0], mesh, pre.meshes[t])
-            pat = pattern_args(t)
-            if start is not None:
-                # the neighbour's correction carried over is only as good as the two frames'
-                # wraps agree; where they do not (one registered from another start), the
-                # frame's own wrap may match the keyframe's pattern better
-                own = pattern_mismatch(mesh, pat[0], pat[1], pat[2])
-                carried = pattern_mismatch(start, pat[0], pat[1], pat[2])
-                rep = dict(rep, step=dict(rep.get("step") or {}, pattern_start_mismatch={
-                    "own": own, "neighbour": carried}))
-                if not carried < own:
-                    start = None
+                start, choice = _alignment_start(mesh, wrapped[n], unaligned[n][0],
+                                                 pre.meshes[t], pat)
+                rep = dict(rep, step=dict(rep.get("step") or {}, pattern_start=choice))
             mesh, rep = align_frame(mesh, rep, pre.meshes[t], pre.keyframes[f.keyframe],
                                     cfg.options, pat, start)
             save_wrap(t, mesh, rep)

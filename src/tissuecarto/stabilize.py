@@ -36,6 +36,10 @@ from .geometry import SurfaceLocator, cotangent_laplacian, face_normals, vertex_
 from .linsolve import solve_spd
 from .mesh import Mesh
 
+# relative residual of the Gauss-Newton step's solve: a step is a linearization anyway (a
+# large-moebius frame: 2.5 -> 2.1 s, vertices within 4e-5 µm of a solve to 1e-8)
+_RTOL = 1e-4
+
 __all__ = ["align_to_pattern", "carry_alignment", "pattern_mismatch"]
 
 # barycentric sample points per triangle: centroid, edge midpoints, and one inner point
@@ -323,7 +327,7 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
         R = sp.block_diag(blocks_r, format="csr")
         rhs = -(Jd.T @ r.ravel()) - np.concatenate(rhs_r)
         A = (P @ (H + R) @ P.T).tocsr()
-        sol = solve_spd(A, P @ rhs, block=k)
+        sol = solve_spd(A, P @ rhs, block=k, rtol=_RTOL)
         step_all = P.T @ sol
         step = (Tm @ step_all[:2 * n]).reshape(n, 3)
         dfield = step_all[2 * n:].reshape(-1, 2, n) if local else None
