@@ -307,16 +307,22 @@ def test_moebius_frames_align_to_the_keyframe_pattern(tmp_path):
     from tissuecarto.synthetic import correspondence_error
 
     figures = {}
-    for pattern in ("keyframe", "none"):
-        mv = synthetic_movie(shape="egg", deformation="large", n_frames=4, n_vertices=1000,
-                             n_spots=60, voxel_size=(2.0, 1.5, 1.5), seed=0)
-        toml = write_synthetic_movie(tmp_path / pattern, movie=mv, regime="moebius", grid=32)
+    mv = synthetic_movie(shape="egg", deformation="large", n_frames=4, n_vertices=1000,
+                         n_spots=60, voxel_size=(2.0, 1.5, 1.5), seed=0)
+    for pattern, start in (("keyframe", "neighbour"), ("none", "neighbour"),
+                           ("keyframe", "wrap")):
+        folder = tmp_path / f"{pattern}-{start}"
+        toml = write_synthetic_movie(folder, movie=mv, regime="moebius", grid=32)
         toml.write_text(toml.read_text().replace(
-            "[projection]", f'[wrapping.options.moebius]\npattern = "{pattern}"\n\n'
-                            "[projection]"))
+            "[projection]", f'[wrapping.options.moebius]\npattern = "{pattern}"\n'
+                            f'pattern_start = "{start}"\n\n[projection]'))
         cfg = load_config(toml)
         res = run_movie(cfg, workers=2, progress=False, report=False)
         assert all(("pattern" in f["step"]) == (pattern != "none") for f in res.frames[1:])
+        if start == "wrap":  # independent frames: each aligned from its own wrap, in a worker
+            assert not any("pattern_start" in f["step"] for f in res.frames[1:])
+            assert not any("start" in f["step"]["pattern"] for f in res.frames[1:])
+            pattern = "wrap"
         w = [read_mesh(cfg.output / "meshes" / f"frame_{t:04d}.obj") for t in cfg.times]
         figures[pattern] = np.percentile(correspondence_error(w, mv)[1:], 95)
         if pattern == "keyframe":
@@ -338,5 +344,7 @@ def test_moebius_frames_align_to_the_keyframe_pattern(tmp_path):
             assert again.done["wrap"] == [2]
             np.testing.assert_allclose(read_mesh(cfg.output / "meshes" / "frame_0002.obj")
                                        .vertices, w[2].vertices, atol=1e-9)
-    # measured: p95 correspondence error 2.07 -> 0.70 µm
+    # measured: p95 correspondence error 2.07 (none) -> 0.72 (from the neighbour), 0.70 µm
+    # (independent; with 3 frames after the keyframe the neighbour's start matters little)
     assert figures["keyframe"] < 0.5 * figures["none"]
+    assert figures["wrap"] < 0.5 * figures["none"]
