@@ -241,11 +241,14 @@ def test_cli_bad_toml_is_one_line(tmp_path):
 
 
 def test_sigint_half_way_then_resume(tmp_path):
-    toml = _small(tmp_path, n=8, grid=200, seed=5)
+    # serial, and projections big enough (~0.11 s each) that the interrupt lands between the
+    # third and the last frame even on a loaded machine (grid 200 on two workers: the eight
+    # projections were written within 0.2 s, and once the run finished before the signal)
+    toml = _small(tmp_path, n=8, grid=480, seed=5)
     proj = tmp_path / "out" / "projections"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "tissuecarto", "movie", "run", str(toml),
-                             "--quiet", "--no-report"], cwd=REPO, env=env,
+                             "--quiet", "--no-report", "--workers", "1"], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120
     while time.time() < deadline and not (proj / "frame_0002.json").exists():
