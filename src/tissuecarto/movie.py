@@ -289,10 +289,10 @@ PATTERN_STARTS = ("neighbour", "wrap")
 
 def pattern_start(options: dict) -> str:
     """Where a Moebius frame's alignment to the keyframe's pattern starts: ``"neighbour"``
-    (default): its wrap moved by the correction the neighbouring frame (on the way from the
-    keyframe) needed, :func:`tissuecarto.stabilize.carry_alignment`, so each frame starts
-    close to its answer and the alignments run one after another; ``"wrap"``: its own wrap,
-    so frames stay independent (in parallel), but a frame far from its keyframe may start
+    (default): from what the neighbouring frame (on the way from the keyframe) found, so each
+    frame starts close to its answer and the alignments run one after another (the best
+    matching of three candidates, see :func:`_alignment_start`); ``"wrap"``: its own wrap, so
+    frames stay independent (in parallel), but a frame far from its keyframe may start
     outside the capture range of the pattern."""
     kind = str(options.get("moebius", {}).get("pattern_start", PATTERN_STARTS[0]))
     if kind not in PATTERN_STARTS:
