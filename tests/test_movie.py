@@ -247,7 +247,12 @@ def test_sigint_half_way_then_resume(tmp_path):
     toml = _small(tmp_path, n=8, grid=480, seed=5)
     proj = tmp_path / "out" / "projections"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "tissuecarto", "movie", "run", str(toml),
+    # a child inherits an ignored SIGINT (pytest started in the background of a script, as a
+    # CI job may be), and Python then keeps ignoring it: the run gets Ctrl-C's usual handler,
+    # as in a terminal, before the CLI starts
+    start = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler);"
+             " sys.argv[0] = 'tissuecarto'; runpy.run_module('tissuecarto', run_name='__main__')")
+    proc = subprocess.Popen([sys.executable, "-c", start, "movie", "run", str(toml),
                              "--quiet", "--no-report", "--workers", "1"], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120
