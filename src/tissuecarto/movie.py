@@ -641,14 +641,15 @@ def _alignment_start(own: Mesh, aligned: Mesh, unaligned: Mesh, target: Mesh,
 
     volume, ref_mesh, ref_volume = pattern
     cands: dict[str, Mesh] = {"own": own}
-    if all(np.array_equal(m.faces, own.faces) for m in (aligned, unaligned, ref_mesh)):
-        loc = SurfaceLocator(target.vertices, target.faces)
-        cands["carried"] = carry_alignment(aligned, unaligned, own, target, locator=loc)
-        try:
-            moved = rigid_step(aligned, target, scale=True)[0]
-            cands["registered"] = moved.with_vertices(loc.query(moved.vertices)[2])
-        except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - degenerate input
-            pass
+    if not all(np.array_equal(m.faces, own.faces) for m in (aligned, unaligned, ref_mesh)):
+        return None, {"chosen": "own", "mismatch": {}}
+    loc = SurfaceLocator(target.vertices, target.faces)
+    cands["carried"] = carry_alignment(aligned, unaligned, own, target, locator=loc)
+    try:
+        moved = rigid_step(aligned, target, scale=True)[0]
+        cands["registered"] = moved.with_vertices(loc.query(moved.vertices)[2])
+    except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - degenerate input
+        pass
     mismatch = {k: pattern_mismatch(m, volume, ref_mesh, ref_volume) for k, m in cands.items()}
     chosen = min(mismatch, key=lambda k: (mismatch[k], k != "own"))
     return (None if chosen == "own" else cands[chosen]), {"chosen": chosen,

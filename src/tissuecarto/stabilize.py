@@ -149,23 +149,29 @@ def pattern_mismatch(mesh: Mesh, volume, reference: Mesh, reference_volume,
     :func:`align_to_pattern`, each channel matched by one gain and offset and divided by the
     reference's spread (0: identical; about 1.4 for unrelated patterns). Compares two
     candidate wraps of the same frame."""
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    B = _sample_matrix(faces, len(mesh.vertices))
+    B = _sample_matrix(np.asarray(mesh.faces, dtype=np.int64), len(mesh.vertices))
     J = _sample(*_channels(reference_volume, sigma), B @ np.asarray(reference.vertices, float))
     I = _sample(*_channels(volume, sigma), B @ np.asarray(mesh.vertices, float))
-    total, count = 0.0, 0
+    gain, off, scale = _intensity_match(J, I)
+    r = (gain * I + off - J) / scale
+    r = r[np.isfinite(r)]
+    return float(np.sqrt(np.mean(r ** 2))) if r.size else float("inf")
+
+
+def _intensity_match(J: np.ndarray, I: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per channel of samples ``J`` (reference) and ``I`` (c, k): the gain and offset that
+    match ``I``'s mean and spread to ``J``'s, and ``J``'s spread (each (c, 1); NaN samples
+    left out)."""
+    gain, off, scale = [], [], []
     for c in range(len(J)):
         ok = np.isfinite(J[c]) & np.isfinite(I[c])
-        if ok.sum() < 2:
-            continue
-        j, i = J[c][ok], I[c][ok]
-        sj, si = float(np.std(j)), float(np.std(i))
-        if sj == 0 or si == 0:
-            continue
-        r = (sj / si * (i - i.mean()) - (j - j.mean())) / sj
-        total += float((r ** 2).sum())
-        count += int(ok.sum())
-    return float(np.sqrt(total / count)) if count else float("inf")
+        sj = float(np.std(J[c][ok])) if ok.any() else 0.0
+        si = float(np.std(I[c][ok])) if ok.any() else 0.0
+        a = sj / si if si > 0 else 1.0
+        gain.append(a)
+        off.append(float(np.mean(J[c][ok]) - a * np.mean(I[c][ok])) if ok.any() else 0.0)
+        scale.append(sj if sj > 0 else 1.0)
+    return tuple(np.asarray(v)[:, None] for v in (gain, off, scale))
 
 
 def _interleave(n: int, k: int) -> sp.csr_matrix:
@@ -242,17 +248,7 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
     n_ch = len(ref_ch)
     J = _sample(ref_ch, ref_inv, ref_org, B @ np.asarray(reference.vertices, dtype=np.float64))
     # per channel: affine intensity match of this frame to the reference, then unit spread
-    I0 = _sample(cur_ch, cur_inv, cur_org, B @ x0)
-    gain, off, scale = [], [], []
-    for c in range(n_ch):
-        ok = np.isfinite(J[c]) & np.isfinite(I0[c])
-        sj = float(np.std(J[c][ok])) if ok.any() else 0.0
-        si = float(np.std(I0[c][ok])) if ok.any() else 0.0
-        a = sj / si if si > 0 else 1.0
-        gain.append(a)
-        off.append(float(np.mean(J[c][ok]) - a * np.mean(I0[c][ok])) if ok.any() else 0.0)
-        scale.append(sj if sj > 0 else 1.0)
-    gain, off, scale = (np.asarray(v)[:, None] for v in (gain, off, scale))
+    gain, off, scale = _intensity_match(J, _sample(cur_ch, cur_inv, cur_org, B @ x0))
     local = intensity_smoothness is not None
     # unknowns per vertex: two tangential coordinates, then (gain, offset) per channel
     k = 2 + 2 * n_ch if local else 2
