@@ -104,13 +104,19 @@ def test_untangle_removes_a_fold_on_a_plane():
     np.testing.assert_array_equal(fixed.vertices[far], folded.vertices[far])
 
 
-def test_cover_inserts_vertices_at_missed_spikes(sphere):
-    # a target with a thin spike that a smooth wrap bridges over
-    t = icosphere(20.0, 3)
+def _spiked_sphere(subdivisions: int, factor: float):
+    """An icosphere of radius 20 µm whose top vertex is pushed out ``factor`` times: a thin
+    spike that a smooth wrap bridges over; returns the mesh and the spike's vertex."""
+    t = icosphere(20.0, subdivisions)
     v = t.vertices.copy()
     top = int(np.argmax(v[:, 2]))
-    v[top] *= 1.15
-    target = t.with_vertices(v)
+    v[top] *= factor
+    return t.with_vertices(v), top
+
+
+def test_cover_inserts_vertices_at_missed_spikes(sphere):
+    # a target with a thin spike that a smooth wrap bridges over
+    target, top = _spiked_sphere(3, 1.15)
     w = shrinkwrap(sphere, target, smooth_target=0, warn=False)
     # drop the spike from the wrap: move the top vertex down to the sphere
     wv = w.vertices.copy()
@@ -128,11 +134,7 @@ def test_climb_reaches_a_thin_spike_without_folding(sphere):
     from tissuecarto.wrapping import _climb
 
     # a needle 10 µm tall on a fine sphere; the coarse wrap bridges over it
-    t = icosphere(20.0, 5)
-    v = t.vertices.copy()
-    top = int(np.argmax(v[:, 2]))
-    v[top] *= 1.5
-    target = t.with_vertices(v)
+    target, top = _spiked_sphere(5, 1.5)
     tloc = SurfaceLocator(target.vertices, target.faces)
     w = shrinkwrap(sphere, target, smooth_target=0, warn=False)
     wv = w.vertices.copy()
