@@ -266,11 +266,21 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
     lo = np.zeros((n_ch, n))
     res_start = res_end = None
     fn0 = face_normals(x0, faces)
+    # Tm's rows (coordinate) and columns (tangential unknown of that coordinate's vertex)
+    tm_rows = np.tile(np.arange(3 * n), 2)
+    vi = np.repeat(np.arange(n), 3)
+    tm_cols = np.concatenate([vi, vi + n])
     used = 0
+
+    def residuals(vals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalized differences (c, k) of this frame's samples to the reference's, and the
+        local gain (c, k) of each sample."""
+        G = gain * (1.0 + (B @ lg.T).T) / scale
+        return G * vals + (off / scale + (B @ lo.T).T) - J / scale, G
+
     for _ in range(int(iterations)):
         vals, grads = _sample(cur_ch, cur_inv, cur_org, B @ x, grad=True)
-        G = gain * (1.0 + (B @ lg.T).T) / scale  # (c, k): the local gain of each sample
-        r = G * vals + (off / scale + (B @ lo.T).T) - J / scale  # (c, k)
+        r, G = residuals(vals)  # (c, k)
         g = grads * G[:, :, None]  # (c, k, 3)
         ok = np.isfinite(r) & np.isfinite(g).all(axis=2)
         r = np.where(ok, r, 0.0)
@@ -304,10 +314,8 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
         tan_scale = max(float(hd[:2 * n].mean()), 1e-12)
         lam = tan_scale * (float(smoothness) / h) ** 2 / lap_mean
         mu = anchor * tan_scale
-        vi = np.repeat(np.arange(n), 3)  # vertex of each coordinate
-        Tm = sp.csr_matrix((np.concatenate([t1.ravel(), t2.ravel()]),
-                            (np.tile(np.arange(3 * n), 2),
-                             np.concatenate([vi, vi + n]))), shape=(3 * n, 2 * n))
+        Tm = sp.csr_matrix((np.concatenate([t1.ravel(), t2.ravel()]), (tm_rows, tm_cols)),
+                           shape=(3 * n, 2 * n))
         Rt = lam * L3 + mu * sp.identity(3 * n)
         blocks_r = [(Tm.T @ Rt @ Tm).tocsr()]
         D = (x - x0).ravel()
@@ -339,9 +347,7 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
         if local:
             lg += frac * dfield[:, 0]
             lo += frac * dfield[:, 1]
-    vals = _sample(cur_ch, cur_inv, cur_org, B @ x)
-    G = gain * (1.0 + (B @ lg.T).T) / scale
-    r = G * vals + (off / scale + (B @ lo.T).T) - J / scale
+    r, _ = residuals(_sample(cur_ch, cur_inv, cur_org, B @ x))
     if res_start is not None:
         res_end = float(np.sqrt(np.nanmean(r ** 2)))
     moved = np.linalg.norm(x - x0, axis=1)
