@@ -36,23 +36,12 @@ started from, projection parameters). A re-run skips frames whose outputs exist 
 hash; ``force`` redoes them. All files are written atomically (temporary file, then rename), so
 an interrupted run leaves no half-written file and keeps every frame already finished.
 
-The run folder layout (agreed with the napari plugin)
------------------------------------------------------
-``tissuecarto movie run MOVIE.toml`` writes into the output folder OUT:
-
-- ``OUT/run.json`` — the resolved configuration, package version, list of frames (time index,
-  mesh path, image path, voxel size), keyframes.
-- ``OUT/meshes/frame_{t:04d}.obj`` — wrapped mesh per frame: keyframe connectivity and UV map
-  (plus ``frame_{t:04d}.json``: the wrap's report and hash).
-- ``OUT/projections/frame_{t:04d}.tif`` — ImageJ hyperstack (Z=layers, C=channels, Y, X)
-  float32, plus ``frame_{t:04d}_positions.tif``, ``frame_{t:04d}_normals.tif`` and the
-  ``frame_{t:04d}.json`` sidecar (parameters, hash), as written by
-  :func:`tissuecarto.io.outputs.write_projection`.
-- ``OUT/movie.tif`` — (T, Z, C, Y, X) ImageJ hyperstack; ``OUT/movie.ome.zarr`` — the same as
-  OME-Zarr (NGFF 0.4 axes order t, c, z, y, x; z = layers).
-- ``OUT/report.json`` (per frame: t, regime, keyframe, fidelity both ways, flipped triangles,
-  distortion, timings), ``OUT/report.html`` (self-contained), ``OUT/plots/*.png``.
-- The image of each frame is read from the path in run.json (volumes are not copied).
+The run folder
+--------------
+The output folder's layout (run.json, meshes/, projections/, movie.tif, movie.ome.zarr,
+report) belongs to :class:`tissuecarto.io.RunFolder`; every file here is written and read
+through it. The image of each frame is read from the path in run.json (volumes are not
+copied).
 """
 
 from __future__ import annotations
@@ -60,7 +49,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import sys
 import time
 import warnings
@@ -74,8 +62,8 @@ import numpy as np
 from .config import AUTO_ORDER, MovieConfig, load_config
 from .errors import ConfigError, TissuecartoError
 from .geometry import SurfaceLocator
-from .io import read_mesh, write_mesh
-from .io.atomic import atomic_path, atomic_write_text
+from .io import read_mesh
+from .io.runfolder import RunFolder
 from .mesh import Mesh
 
 __all__ = [
@@ -114,13 +102,6 @@ def _file_digest(path: Path) -> str:
 def _image_identity(path: Path) -> dict:
     st = os.stat(path)
     return {"path": str(Path(path).resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
-
-
-def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
 
 
 def _jsonable(x: Any) -> Any:
@@ -744,48 +725,6 @@ def project_frame(mesh: Mesh, image_path: str, voxel_size, axes: str | None, par
     return proj, time.perf_counter() - t0
 
 
-def _projection_files(out: Path, t: int) -> dict[str, Path]:
-    """The agreed per-frame projection files of the run folder."""
-    d = Path(out) / "projections"
-    return {"projection": d / f"frame_{t:04d}.tif", "positions": d / f"frame_{t:04d}_positions.tif",
-            "normals": d / f"frame_{t:04d}_normals.tif", "json": d / f"frame_{t:04d}.json"}
-
-
-def _write_projection(proj, out: Path, t: int, extra: dict) -> None:
-    """Write frame ``t``'s projection with :func:`tissuecarto.io.outputs.write_projection`
-    (``extra`` holds the frame's hash) and give the files the run folder's names. The sidecar
-    JSON is moved into place last: it marks the frame as done."""
-    from .io.outputs import write_projection
-
-    want = _projection_files(out, t)
-    got = write_projection(proj, want["projection"].with_suffix(""), extra=extra)
-    for key in ("projection", "positions", "normals"):
-        if Path(got[key]) != want[key]:
-            os.replace(got[key], want[key])
-    meta = _read_json(Path(got["json"])) or {}
-    if "files" in meta:
-        meta["files"] = {k: want[k].name for k in ("projection", "positions", "normals")}
-    atomic_write_text(want["json"], json.dumps(meta, indent=2) + "\n")
-    if Path(got["json"]) != want["json"]:
-        Path(got["json"]).unlink(missing_ok=True)
-
-
-def _read_projection_stack(path: Path) -> np.ndarray:
-    """(Z, C, Y, X) float32 from a frame's ImageJ hyperstack."""
-    import tifffile
-
-    arr = tifffile.imread(path)
-    with tifffile.TiffFile(path) as tf:
-        axes = tf.series[0].axes.upper()
-    want = "ZCYX"
-    for a in want:
-        if a not in axes:
-            arr = arr[None]
-            axes = a + axes
-    return np.ascontiguousarray(np.transpose(arr, [axes.index(a) for a in want]),
-                                dtype=np.float32)
-
-
 # ------------------------------------------------------------------------------------ the run
 @dataclass
 class MovieRun:
@@ -841,8 +780,7 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
     say = log or ((lambda s: print(s, file=sys.stderr)) if progress else (lambda s: None))
     pre = preflight(cfg)
     out = Path(cfg.output)
-    (out / "meshes").mkdir(parents=True, exist_ok=True)
-    (out / "projections").mkdir(parents=True, exist_ok=True)
+    rf = RunFolder(out).create()
     frames = {f.t: f for f in pre.frames}
     workers = cfg.workers if workers is None else workers
     scheduler = cfg.scheduler if scheduler is None else scheduler
@@ -853,7 +791,7 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
                     "source": f.source, "regime": f.regime} for f in pre.frames],
         "keyframes": [{"t": k.t, "mesh": str(k.mesh)} for k in cfg.keyframes],
     }
-    atomic_write_text(out / "run.json", json.dumps(run_info, indent=1))
+    rf.write_run_info(run_info)
 
     digests = {t: _file_digest(frames[t].mesh_path) for t in frames}
     key_digest = {k.t: _file_digest(k.mesh) for k in cfg.keyframes}
@@ -927,27 +865,16 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
         ref = choice[1]
         return volume(t), wrapped[ref], volume(ref)
 
-    def paths(t: int) -> tuple[Path, Path]:
-        return out / "meshes" / f"frame_{t:04d}.obj", out / "meshes" / f"frame_{t:04d}.json"
-
     def up_to_date(t: int) -> bool:
-        obj, side = paths(t)
-        meta = _read_json(side)
-        return (not force and meta is not None and meta.get("hash") == whash(t)
-                and obj.exists())
+        return not force and rf.wrap_hash(t) == whash(t)
 
     def save_wrap(t: int, mesh: Mesh, rep: dict) -> None:
-        obj, side = paths(t)
-        write_mesh(mesh.replace(name=f"frame_{t:04d}"), obj)
         rep = dict(rep, t=t, keyframe=frames[t].keyframe, source=frames[t].source)
-        atomic_write_text(side, json.dumps({"t": t, "hash": whash(t),
-                                            "report": _jsonable(rep)}, indent=1))
+        rf.write_wrap(t, mesh, _jsonable(rep), whash(t))
         wrapped[t], wrap_reports[t] = mesh, rep
 
     def load_wrap(t: int) -> None:
-        obj, side = paths(t)
-        wrapped[t] = read_mesh(obj)
-        wrap_reports[t] = _read_json(side)["report"]
+        wrapped[t], wrap_reports[t] = rf.read_wrap(t)
 
     executor = make_executor(workers, scheduler)
     try:
@@ -1047,12 +974,9 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
 
         ptodo, proj_seconds = [], {}
         for t in cfg.times:
-            files = _projection_files(out, t)
-            extra = (_read_json(files["json"]) or {}).get("extra") or {}
-            if (not force and extra.get("tissuecarto_hash") == phash[t]
-                    and all(files[k].exists() for k in ("projection", "positions", "normals"))):
+            if not force and rf.projection_hash(t) == phash[t]:
                 skipped["project"].append(t)
-                proj_seconds[t] = extra.get("seconds")
+                proj_seconds[t] = rf.projection_seconds(t)
             else:
                 ptodo.append(t)
         tasks = [(wrapped[t], str(frames[t].image_path), cfg.voxel_size, cfg.axes, params,
@@ -1060,8 +984,8 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
         bar = tqdm(total=len(ptodo), desc="project", unit="frame", disable=not progress)
         for i, (proj, secs) in executor.run(project_frame, tasks):
             t = ptodo[i]
-            _write_projection(proj, out, t, {"tissuecarto_hash": phash[t], "t": t,
-                                             "seconds": secs})
+            rf.write_projection(t, proj, {"tissuecarto_hash": phash[t], "t": t,
+                                          "seconds": secs})
             proj_seconds[t] = secs
             done["project"].append(t)
             bar.update()
@@ -1071,16 +995,11 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
 
     # ---- stage 3: movie hyperstack and OME-Zarr
     movie_hash = _hash([phash[t] for t in cfg.times])
-    movie_meta = _read_json(out / "movie.json")
-    if force or movie_meta is None or movie_meta.get("hash") != movie_hash or not (
-            out / "movie.tif").exists() or not (out / "movie.ome.zarr").exists():
+    if force or rf.movie_hash() != movie_hash:
         say("writing movie.tif and movie.ome.zarr")
-        stack = np.stack([_read_projection_stack(_projection_files(out, t)["projection"])
-                          for t in cfg.times])  # (T, Z, C, Y, X)
-        write_movie_tiff(stack, out / "movie.tif", cfg.offsets)
-        write_ome_zarr(stack, out / "movie.ome.zarr", cfg.offsets)
-        atomic_write_text(out / "movie.json", json.dumps({"hash": movie_hash,
-                                                          "shape": list(stack.shape)}))
+        stack = np.stack([rf.read_projection(t) for t in cfg.times])  # (T, Z, C, Y, X)
+        rf.write_movie(stack, offsets=cfg.offsets, hash=movie_hash,
+                       pixel_size_um=rf.projection_pixel_size(cfg.times))
 
     entries = []
     for t in cfg.times:
@@ -1094,53 +1013,6 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
 
         write_report(res, cfg)
     return res
-
-
-def write_movie_tiff(stack: np.ndarray, path: Path, offsets=None) -> Path:
-    """Write a (T, Z, C, Y, X) float32 stack as an ImageJ hyperstack (opens as a movie)."""
-    import tifffile
-
-    md = {"axes": "TZCYX", "unit": "pixel"}
-    if offsets is not None and len(offsets) > 1:
-        md["spacing"] = float(np.diff(offsets).mean())
-    with atomic_path(path) as tmp:
-        tifffile.imwrite(tmp, np.ascontiguousarray(stack, dtype=np.float32), imagej=True,
-                         metadata=md)
-    return Path(path)
-
-
-def write_ome_zarr(stack: np.ndarray, path: Path, offsets=None) -> Path:
-    """Write a (T, Z, C, Y, X) stack as OME-Zarr (NGFF 0.4, stored t, c, z, y, x), atomically:
-    the folder is written beside the target and renamed over it."""
-    import zarr
-
-    path = Path(path)
-    tmp = path.parent / f".{path.name}.part{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    data = np.ascontiguousarray(np.transpose(stack, (0, 2, 1, 3, 4)), dtype=np.float32)
-    zs = float(np.diff(offsets).mean()) if offsets is not None and len(offsets) > 1 else 1.0
-    root = zarr.open_group(str(tmp), mode="w", zarr_format=2)
-    z, y, x = data.shape[2:]
-    arr = root.create_array("0", shape=data.shape, dtype="float32",
-                            chunks=(1, 1, z, min(y, 512), min(x, 512)))
-    arr[...] = data
-    root.attrs["multiscales"] = [{
-        "version": "0.4", "name": path.stem,
-        "axes": [{"name": "t", "type": "time"}, {"name": "c", "type": "channel"},
-                 {"name": "z", "type": "space", "unit": "micrometer"},
-                 {"name": "y", "type": "space"}, {"name": "x", "type": "space"}],
-        "datasets": [{"path": "0", "coordinateTransformations": [
-            {"type": "scale", "scale": [1.0, 1.0, zs, 1.0, 1.0]}]}],
-    }]
-    old = None
-    if path.exists():
-        old = path.parent / f".{path.name}.old{os.getpid()}"
-        os.replace(path, old)
-    os.replace(tmp, path)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-    return path
 
 
 def run(toml_path: str | os.PathLike, **kwargs) -> MovieRun:

@@ -165,24 +165,44 @@ def read_tiff_layers(path: str | os.PathLike) -> list[LayerData]:
 
 
 def _read_movie_tiff(path: Path) -> tuple[np.ndarray, dict]:
-    """movie.tif (T, Z, C, Y, X) -> (T, C, Z, Y, X) float32 and calibration."""
+    """movie.tif (T, Z, C, Y, X) -> (T, C, Z, Y, X) float32 true values and calibration (from
+    the ImageJ metadata, or the run folder's movie.json for a BigTIFF OME-TIFF)."""
     import tifffile
 
-    with tifffile.TiffFile(path) as tf:
-        series = tf.series[0]
-        axes = series.axes.upper()
-        data = series.asarray()
-        from ._runfolder import _imagej_scale
+    from ..io.outputs import decode_uint16, read_imagej_values
+    from ..io.runfolder import RunFolder
+    from ._runfolder import _imagej_scale
 
+    data, axes, ij = read_imagej_values(path)
+    with tifffile.TiffFile(path) as tf:
         scale, unit = _imagej_scale(tf)
+    movie = RunFolder(path.parent).movie_info() if path.name == "movie.tif" else None
+    info = {}
+    if isinstance(ij.get("Info"), str):
+        try:
+            info = json.loads(ij["Info"])
+        except json.JSONDecodeError:
+            info = {}
+    offsets = info.get("normal_offsets_um") if isinstance(info, dict) else None
+    if not ij and movie is not None:  # the BigTIFF OME-TIFF: calibration in movie.json
+        cal = movie.get("value_calibration")
+        if cal and data.dtype != np.float32:
+            data = decode_uint16(data, cal["offset"], cal["scale"], cal.get("nan_code", 0))
+        offsets = movie.get("normal_offsets_um")
+        if offsets and len(offsets) > 1:
+            scale[0] = float(np.diff(offsets).mean())
+        if movie.get("pixel_size_um_yx"):
+            scale[1:] = movie["pixel_size_um_yx"]
+    data = data.astype(np.float32, copy=False)
     for a in "CZ":
         if a not in axes:
             data = np.expand_dims(data, 1)
             axes = axes[0] + a + axes[1:]
     if sorted(axes) != sorted("TCZYX"):
         raise RunFolderError(f"{path}: cannot read axes {axes!r} as T, Z, C, Y, X")
-    data = np.transpose(data, [axes.index(a) for a in "TCZYX"]).astype(np.float32, copy=False)
-    return data, {"scale": scale, "unit": unit, "offsets": None, "axes": axes}
+    data = np.transpose(data, [axes.index(a) for a in "TCZYX"])
+    offsets = None if offsets is None else np.asarray(offsets, dtype=np.float64)
+    return data, {"scale": scale, "unit": unit, "offsets": offsets, "axes": axes}
 
 
 def _json_safe(meta: dict) -> dict:

@@ -1,17 +1,9 @@
 """Read the output folder of ``tissuecarto movie run`` and projection TIFFs, without napari.
 
-The run folder layout (agreed with the movie pipeline)::
-
-    OUT/run.json                        configuration, version, frames, keyframes
-    OUT/meshes/frame_{t:04d}.obj        wrapped mesh per frame (keyframe connectivity and UV)
-    OUT/projections/frame_{t:04d}.tif   ImageJ hyperstack (Z=layers, C=channels, Y, X) float32
-    OUT/movie.tif, OUT/report.json, ...
-
-``run.json`` lists the frames as objects with the time index (``t``), the frame's own mesh
-(``mesh``), its image (``image``) and its voxel size in µm (``voxel_size``, z y x); relative
-paths are taken relative to the run folder, then to the folder of the movie's TOML file
-(``config_path`` or ``config_dir`` when present). Volumes are read from those paths; they are
-not copied into the run folder.
+The layout is :class:`tissuecarto.io.RunFolder`'s; :func:`read_movie_run` reads through it
+(run.json's frames: ``t``, ``mesh``, ``image``, ``voxel_size`` z y x in µm; relative paths are
+taken from the run folder). Volumes are read from those paths; they are not copied into the
+run folder. Projections stored as uint16 are scaled back to their true values.
 """
 
 from __future__ import annotations
@@ -26,8 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import TissuecartoError
 from ..io import read_mesh
+from ..io.outputs import read_imagej_values
+from ..io.runfolder import RunFolder, RunFolderError, to_zcyx
 from ..mesh import Mesh
 
 __all__ = [
@@ -39,26 +32,8 @@ __all__ = [
 ]
 
 
-class RunFolderError(TissuecartoError):
-    """A movie run folder or one of its files is missing or malformed."""
-
-
 class RunFolderWarning(UserWarning):
     """Part of a run folder is missing; the rest is shown."""
-
-
-_T_KEYS = ("t", "time", "index", "frame")
-_MESH_KEYS = ("mesh", "mesh_path", "surface")
-_IMAGE_KEYS = ("image", "image_path", "volume", "volume_path")
-_VOXEL_KEYS = ("voxel_size", "resolution", "spacing")
-_OFFSET_KEYS = ("normal_offsets_um", "offsets")
-
-
-def _get(d: dict, keys: tuple[str, ...], default=None):
-    for k in keys:
-        if k in d and d[k] is not None:
-            return d[k]
-    return default
 
 
 @dataclass
@@ -147,20 +122,9 @@ class MovieRun:
         return da.stack(parts)
 
 
-def _resolve(p, bases: list[Path]) -> Path | None:
-    if p is None:
-        return None
-    p = Path(os.path.expanduser(str(p)))
-    if p.is_absolute():
-        return p
-    for b in bases:
-        if (b / p).exists():
-            return b / p
-    return bases[0] / p
-
-
 def read_movie_run(path: str | os.PathLike, projections: bool = True) -> MovieRun:
-    """Read a run folder written by ``tissuecarto movie run``.
+    """Read a run folder written by ``tissuecarto movie run``, through
+    :class:`~tissuecarto.io.RunFolder`.
 
     Parameters
     ----------
@@ -176,82 +140,40 @@ def read_movie_run(path: str | os.PathLike, projections: bool = True) -> MovieRu
     Raises
     ------
     RunFolderError
-        If ``run.json`` is missing or malformed, or a listed frame has no wrapped mesh.
+        If ``run.json`` is missing, malformed or of a newer schema, or a listed frame has no
+        wrapped mesh.
     """
-    path = Path(path)
-    if path.is_file() and path.name == "run.json":
-        path = path.parent
-    cfg_file = path / "run.json"
-    if not cfg_file.exists():
-        raise RunFolderError(f"{path}: not a movie run folder (no run.json)")
-    try:
-        cfg = json.loads(cfg_file.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise RunFolderError(f"{cfg_file}: cannot read run.json: {exc}") from None
-    frames = cfg.get("frames")
-    if not isinstance(frames, list) or not frames:
-        raise RunFolderError(f"{cfg_file}: 'frames' must be a non-empty list")
-    bases = [path]
-    for key in ("config_dir", "config_path", "config_file"):
-        if isinstance(cfg.get(key), str):
-            b = Path(cfg[key])
-            bases.append(b if key == "config_dir" else b.parent)
-    times: list[int] = []
-    image_paths: list[Path | None] = []
-    mesh_paths: list[Path | None] = []
+    rf = RunFolder(path)
+    cfg = rf.read_run_info()
+    frames = cfg["frames"]
+    times = [int(fr["t"]) for fr in frames]
+    image_paths = [rf.resolve(fr.get("image")) for fr in frames]
+    mesh_paths = [rf.resolve(fr.get("mesh")) for fr in frames]
     voxel = None
     for i, fr in enumerate(frames):
-        if isinstance(fr, (int, np.integer)):
-            fr = {"t": int(fr)}
-        if not isinstance(fr, dict):
-            raise RunFolderError(f"{cfg_file}: frames[{i}] must be an object, got {fr!r}")
-        t = _get(fr, _T_KEYS)
-        if not isinstance(t, (int, float)) or int(t) != t:
-            raise RunFolderError(f"{cfg_file}: frames[{i}] needs an integer time index 't'")
-        times.append(int(t))
-        image_paths.append(_resolve(_get(fr, _IMAGE_KEYS), bases))
-        mesh_paths.append(_resolve(_get(fr, _MESH_KEYS), bases))
-        vs = _get(fr, _VOXEL_KEYS)
-        if vs is not None and voxel is None:
-            vs = np.asarray(vs, dtype=np.float64).reshape(-1)
-            if vs.size == 1:
-                vs = np.repeat(vs, 3)
-            if vs.shape != (3,) or np.any(vs <= 0):
-                raise RunFolderError(f"{cfg_file}: frames[{i}].voxel_size must be 3 positive "
-                                     f"numbers (z, y, x) in µm, got {fr.get('voxel_size')!r}")
-            voxel = vs
-    if voxel is None:
-        vs = _get(cfg, _VOXEL_KEYS) or _get(cfg.get("config", {}) or {}, _VOXEL_KEYS)
-        voxel = np.ones(3) if vs is None else np.broadcast_to(
-            np.asarray(vs, dtype=np.float64).reshape(-1), (3,)).copy()
-    keys = []
-    for k in cfg.get("keyframes", []) or []:
-        kt = _get(k, _T_KEYS) if isinstance(k, dict) else k
-        if isinstance(kt, (int, float)):
-            keys.append(int(kt))
-    wrapped = []
-    for t in times:
-        f = path / "meshes" / f"frame_{t:04d}.obj"
-        if not f.exists():
-            raise RunFolderError(f"{path}: frame {t} is listed in run.json but {f} is missing")
-        wrapped.append(read_mesh(f).replace(name=f"frame_{t:04d}"))
-    run = MovieRun(path, cfg, times, wrapped, keys, voxel, image_paths, mesh_paths)
+        if fr.get("voxel_size") is None:
+            continue
+        vs = np.asarray(fr["voxel_size"], dtype=np.float64).reshape(-1)
+        if vs.shape != (3,) or np.any(vs <= 0):
+            raise RunFolderError(f"{rf.run_json}: frames[{i}].voxel_size must be 3 positive "
+                                 f"numbers (z, y, x) in µm, got {fr.get('voxel_size')!r}")
+        voxel = vs
+        break
+    wrapped = [rf.read_wrap(t)[0] for t in times]
+    run = MovieRun(rf.path, cfg, times, wrapped, rf.keyframe_times(),
+                   np.ones(3) if voxel is None else voxel, image_paths, mesh_paths)
     if projections:
-        files = [path / "projections" / f"frame_{t:04d}.tif" for t in times]
+        files = [rf.projection_paths(t)["projection"] for t in times]
         have = [f.exists() for f in files]
         if all(have):
-            stack, metas = [], []
-            for f in files:
-                d, meta = read_projection_tiff(f)
-                stack.append(d)
-                metas.append(meta)
+            stack = [np.transpose(rf.read_projection(t), (1, 0, 2, 3)) for t in times]
             if len({d.shape for d in stack}) > 1:
-                raise RunFolderError(f"{path}/projections: frames differ in shape")
+                raise RunFolderError(f"{rf.projections_dir}: frames differ in shape")
             run.projections = np.stack(stack)
-            run.projection_meta = metas[0]
+            run.projection_meta = _projection_meta(files[0], stack[0].shape[1])
         elif any(have):
-            warnings.warn(f"{path}/projections: only {sum(have)} of {len(files)} frames have a "
-                          "projection; projections not shown", RunFolderWarning, stacklevel=2)
+            warnings.warn(f"{rf.projections_dir}: only {sum(have)} of {len(files)} frames have "
+                          "a projection; projections not shown", RunFolderWarning, stacklevel=2)
     return run
 
 
@@ -281,7 +203,8 @@ def read_projection_tiff(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
     Returns
     -------
     data : (C, L, Y, X) float32
-        The package's projection order (channels, layers, rows, cols).
+        The package's projection order (channels, layers, rows, cols); true values (a uint16
+        file is scaled back by its calibration, NaN restored).
     meta : dict
         ``scale`` (layer step, row step, column step; µm from the file's calibration),
         ``unit``, ``offsets`` (µm, from the JSON sidecar ``<stem>.json`` or the ImageJ
@@ -296,33 +219,30 @@ def read_projection_tiff(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
 
     path = Path(path)
     try:
-        with tifffile.TiffFile(path) as tf:
-            series = tf.series[0]
-            axes = series.axes.upper()
-            data = series.asarray()
-            scale, unit = _imagej_scale(tf)
-            ij = dict(tf.imagej_metadata or {})
+        data, axes, _ = read_imagej_values(path)
     except (OSError, ValueError, KeyError, IndexError, tifffile.TiffFileError) as exc:
         raise RunFolderError(f"{path}: cannot read projection TIFF: {exc}") from None
-    axes = axes.replace("S", "C")
     for a in axes:
-        if a not in "TZCYXQI":
+        if a not in "TZCYXSQI":
             raise RunFolderError(f"{path}: unexpected axis {a!r} in {axes!r}")
-    axes = axes.replace("Q", "Z").replace("I", "Z")
-    if "T" in axes:
-        ti = axes.index("T")
-        if data.shape[ti] != 1:
-            raise RunFolderError(f"{path}: a projection has no time axis (got {axes!r} with "
-                                 f"{data.shape[ti]} frames); open movie.tif as an image")
-        data = np.take(data, 0, axis=ti)
-        axes = axes.replace("T", "")
-    for a in "CZ":
-        if a not in axes:
-            data = data[None]
-            axes = a + axes
-    if sorted(axes) != sorted("CZYX") or len(axes) != 4:
-        raise RunFolderError(f"{path}: cannot read axes {axes!r} as Z, C, Y, X")
-    data = np.transpose(data, [axes.index(a) for a in "CZYX"]).astype(np.float32, copy=False)
+    if "T" in axes and data.shape[axes.index("T")] != 1:
+        raise RunFolderError(f"{path}: a projection has no time axis (got {axes!r} with "
+                             f"{data.shape[axes.index('T')]} frames); open movie.tif as an image")
+    data = np.transpose(to_zcyx(data, axes, path), (1, 0, 2, 3))
+    meta = _projection_meta(path, data.shape[1])
+    meta["axes"] = axes
+    return data, meta
+
+
+def _projection_meta(path: Path, n_layers: int) -> dict:
+    """A projection TIFF's calibration: ``scale`` (layer step, row step, column step in µm),
+    ``unit``, ``offsets`` (from the sidecar, the ImageJ Info written by write_projection, or
+    the ``offsets`` key of napari's writer), ``sidecar``."""
+    import tifffile
+
+    with tifffile.TiffFile(path) as tf:
+        scale, unit = _imagej_scale(tf)
+        ij = dict(tf.imagej_metadata or {})
     sidecar = None
     side = path.with_suffix(".json")
     if side.exists():
@@ -330,30 +250,27 @@ def read_projection_tiff(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
             sidecar = json.loads(side.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError) as exc:
             warnings.warn(f"{side}: unreadable sidecar ({exc}); using the TIFF's calibration",
-                          RunFolderWarning, stacklevel=2)
-    offsets = None
+                          RunFolderWarning, stacklevel=3)
     info = {}
     if isinstance(ij.get("Info"), str):  # write_projection puts the offsets there as JSON
         try:
             info = json.loads(ij["Info"])
         except json.JSONDecodeError:
             info = {}
-    sources = (sidecar or {}, (sidecar or {}).get("params", {}) or {}, info, ij)
-    for src in sources:
-        if not isinstance(src, dict):
-            continue
-        off = next((src[k] for k in _OFFSET_KEYS if src.get(k) is not None), None)
+    offsets = None
+    for src, key in ((sidecar, "normal_offsets_um"), (info, "normal_offsets_um"),
+                     (ij, "offsets")):  # the last: napari's write_image
+        off = src.get(key) if isinstance(src, dict) else None
         if off is not None:
             if isinstance(off, str):
                 off = [float(x) for x in off.replace(",", " ").split()]
             offsets = np.asarray(off, dtype=np.float64).reshape(-1)
             break
-    if offsets is not None and len(offsets) == data.shape[1] and len(offsets) > 1:
+    if offsets is not None and len(offsets) == n_layers and len(offsets) > 1:
         steps = np.diff(offsets)
         if np.allclose(steps, steps[0]) and steps[0] > 0:
             scale[0] = steps[0]
-    return data, {"scale": scale, "unit": unit, "offsets": offsets, "sidecar": sidecar,
-                  "axes": axes}
+    return {"scale": scale, "unit": unit, "offsets": offsets, "sidecar": sidecar}
 
 
 def _reader_for_volumes() -> Callable[..., Any] | None:

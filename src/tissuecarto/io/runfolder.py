@@ -1,0 +1,514 @@
+"""The output folder of a movie run, as a type: its layout, its files, reading and writing.
+
+:class:`RunFolder` is the one place that knows the layout. ``tissuecarto movie run`` writes
+through it; the napari reader and the Blender extension read through it. For a folder OUT:
+
+- ``OUT/run.json``: ``schema`` (:data:`RUN_SCHEMA_VERSION`; files written before the key
+  existed are schema 1), ``version`` (the package's), ``config`` (the resolved
+  configuration), ``frames`` (per frame: ``t``, ``mesh``, ``image``, ``voxel_size`` z y x in
+  µm, ``keyframe``, ``source``, ``regime``), ``keyframes`` (``t``, ``mesh``). Volumes are not
+  copied: each frame's image is read from its path (relative paths: from OUT).
+- ``OUT/meshes/frame_{t:04d}.obj``: the wrapped mesh (keyframe connectivity and UV map), and
+  ``frame_{t:04d}.json``: ``{"t", "hash", "report"}``, the wrap's report and the hash of
+  everything it depends on.
+- ``OUT/projections/frame_{t:04d}.tif``: ImageJ hyperstack (Z = layers, C = channels, Y, X),
+  float32 or calibrated uint16; ``frame_{t:04d}_positions.tif``, ``frame_{t:04d}_normals.tif``;
+  ``frame_{t:04d}.json``: the sidecar of :func:`tissuecarto.io.outputs.write_projection_files`
+  with ``extra`` = ``{"tissuecarto_hash", "t", "seconds"}``, written last.
+- ``OUT/movie.tif``: (T, Z, C, Y, X) ImageJ hyperstack calibrated in µm (layer spacing and
+  origin from the offsets, UV pixel size, frame interval); above 4 GB a BigTIFF OME-TIFF
+  instead (see :meth:`RunFolder.write_movie`). ``OUT/movie.ome.zarr``: the same as OME-Zarr
+  (NGFF 0.4, axes t, c, z, y, x; one chunk per frame, channel and layer). ``OUT/movie.json``:
+  ``{"hash", "shape", "dtype", "value_calibration", "tiff"}``.
+- ``OUT/report.json``, ``OUT/report.html``, ``OUT/plots/*.png``: the report
+  (:mod:`tissuecarto.report`).
+
+Every file is written atomically (temporary file, then rename) and follows the umask.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import TissuecartoError
+from .atomic import atomic_dir, atomic_path, atomic_write_text
+from .outputs import (
+    check_dtype,
+    encode_uint16,
+    imagej_calibration_metadata,
+    read_imagej_values,
+    value_calibration,
+    write_projection_files,
+)
+
+__all__ = ["RUN_SCHEMA_VERSION", "RunFolder", "RunFolderError"]
+
+#: the version of run.json's layout this package writes; readers accept it and older ones
+RUN_SCHEMA_VERSION: int = 2
+#: data size from which movie.tif is a BigTIFF (tifffile's own limit: 4 GB less 32 MB)
+BIGTIFF_THRESHOLD = 2**32 - 2**25
+_PROJECTION_FILES = ("projection", "positions", "normals")
+
+
+class RunFolderError(TissuecartoError):
+    """A movie run folder or one of its files is missing or malformed."""
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return str(x)
+
+
+def _read_json(path: Path) -> Any:
+    """The JSON in ``path``; None if it is missing or unreadable."""
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+class RunFolder:
+    """The output folder of ``tissuecarto movie run``; see the module docstring.
+
+    Parameters
+    ----------
+    path : path-like
+        The folder (or its ``run.json``). Nothing is created or read until asked.
+
+    Examples
+    --------
+    >>> rf = RunFolder("out")                                        # doctest: +SKIP
+    >>> rf.times(), rf.read_projection(rf.times()[0]).shape          # doctest: +SKIP
+    ([0, 1, 2], (5, 1, 512, 512))
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        path = Path(path)
+        if path.name == "run.json" and not path.is_dir():
+            path = path.parent
+        self.path = path
+
+    def __repr__(self) -> str:
+        return f"RunFolder({str(self.path)!r})"
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, RunFolder) and other.path == self.path
+
+    def __hash__(self) -> int:
+        return hash(self.path)
+
+    # ----------------------------------------------------------------------------- layout
+    @property
+    def run_json(self) -> Path:
+        return self.path / "run.json"
+
+    @property
+    def meshes_dir(self) -> Path:
+        return self.path / "meshes"
+
+    @property
+    def projections_dir(self) -> Path:
+        return self.path / "projections"
+
+    @property
+    def movie_tiff(self) -> Path:
+        return self.path / "movie.tif"
+
+    @property
+    def movie_zarr(self) -> Path:
+        return self.path / "movie.ome.zarr"
+
+    @property
+    def movie_json(self) -> Path:
+        return self.path / "movie.json"
+
+    @property
+    def report_json(self) -> Path:
+        return self.path / "report.json"
+
+    @property
+    def report_html(self) -> Path:
+        return self.path / "report.html"
+
+    @property
+    def plots_dir(self) -> Path:
+        return self.path / "plots"
+
+    def wrap_mesh_path(self, t: int) -> Path:
+        """``meshes/frame_{t:04d}.obj``"""
+        return self.meshes_dir / f"frame_{int(t):04d}.obj"
+
+    def wrap_sidecar_path(self, t: int) -> Path:
+        """``meshes/frame_{t:04d}.json``"""
+        return self.meshes_dir / f"frame_{int(t):04d}.json"
+
+    def projection_paths(self, t: int) -> dict[str, Path]:
+        """Frame ``t``'s projection files: keys ``projection``, ``positions``, ``normals``,
+        ``json``."""
+        d, stem = self.projections_dir, f"frame_{int(t):04d}"
+        return {"projection": d / f"{stem}.tif", "positions": d / f"{stem}_positions.tif",
+                "normals": d / f"{stem}_normals.tif", "json": d / f"{stem}.json"}
+
+    # ----------------------------------------------------------------------------- writing
+    def create(self) -> RunFolder:
+        """Make the folder and its ``meshes`` and ``projections`` folders; returns self."""
+        self.meshes_dir.mkdir(parents=True, exist_ok=True)
+        self.projections_dir.mkdir(parents=True, exist_ok=True)
+        return self
+
+    def write_run_info(self, info: dict) -> None:
+        """Write ``run.json``: ``info`` with ``"schema": RUN_SCHEMA_VERSION`` first."""
+        data = {"schema": RUN_SCHEMA_VERSION, **{k: v for k, v in info.items()
+                                                 if k != "schema"}}
+        atomic_write_text(self.run_json, json.dumps(data, indent=1, default=_json_default))
+
+    def write_wrap(self, t: int, mesh, report: dict, hash: str) -> None:
+        """Write frame ``t``'s wrapped mesh (OBJ) and then its sidecar
+        ``{"t", "hash", "report"}``."""
+        from .mesh_files import write_mesh
+
+        write_mesh(mesh.replace(name=f"frame_{int(t):04d}"), self.wrap_mesh_path(t))
+        atomic_write_text(self.wrap_sidecar_path(t), json.dumps(
+            {"t": int(t), "hash": hash, "report": report}, indent=1, default=_json_default))
+
+    def write_projection(self, t: int, proj, extra: dict, *, dtype: str = "float32") -> None:
+        """Write frame ``t``'s projection (a :class:`~tissuecarto.projection.Projection`) with
+        :func:`~tissuecarto.io.outputs.write_projection_files`; ``extra`` (the frame's hash,
+        timings) goes into the sidecar, which is moved into place last."""
+        write_projection_files(proj, self.projection_paths(t), extra=extra, dtype=dtype)
+
+    def write_movie(self, stack: np.ndarray, *, offsets, pixel_size_um=None,
+                    frame_interval: float | None = None, dtype: str = "float32", hash: str,
+                    bigtiff_threshold: int = BIGTIFF_THRESHOLD) -> None:
+        """Write ``movie.tif``, ``movie.ome.zarr`` and then ``movie.json``.
+
+        Parameters
+        ----------
+        stack : (T, Z, C, Y, X) float array
+            Frames x layers x channels x rows x columns; NaN outside the map.
+        offsets : (Z,) sequence of float
+            Normal offsets of the layers in µm: the Z spacing (their mean step) and origin.
+        pixel_size_um : float or (dy, dx), optional
+            UV pixel size in µm (rows, columns); uncalibrated (1 pixel) if None.
+        frame_interval : float, optional
+            Seconds between frames (ImageJ ``finterval``, the OME-Zarr t scale).
+        dtype : {'float32', 'uint16'}
+            Stored sample type. uint16 carries one linear calibration for the whole movie
+            (ImageJ ``cf=0``, ``c0``, ``c1``; the same in movie.json and the OME-Zarr's
+            ``tissuecarto`` attributes); stored 0 is NaN.
+        hash : str
+            The hash of everything the movie depends on (:meth:`movie_hash` returns it).
+        bigtiff_threshold : int
+            Data size in bytes above which movie.tif is written as a BigTIFF OME-TIFF (axes,
+            µm sizes and frame interval in the OME-XML; Fiji opens it with Bio-Formats).
+            Below it, an ImageJ hyperstack: tifffile can write those beyond 4 GB only as
+            ImageJ's own non-standard "one IFD, contiguous data" files, which ImageJ reads
+            but most other TIFF readers (Bio-Formats among them) do not.
+        """
+        dtype = check_dtype(dtype)
+        stack = np.asarray(stack)
+        if stack.ndim != 5:
+            raise ValueError(f"write_movie: stack must be (T, Z, C, Y, X), got {stack.shape}")
+        offsets = np.asarray(offsets, dtype=np.float64).reshape(-1)
+        if len(offsets) != stack.shape[1]:
+            raise ValueError(f"write_movie: {len(offsets)} offsets for {stack.shape[1]} layers")
+        if dtype == "uint16":
+            stored, c0, c1 = encode_uint16(stack)
+            calibration = value_calibration(c0, c1)
+        else:
+            stored, calibration = np.asarray(stack, dtype=np.float32), None
+        dz = float(np.diff(offsets).mean()) if len(offsets) > 1 else 1.0
+        if pixel_size_um is None:
+            px, unit = (1.0, 1.0), "pixel"
+        else:
+            px, unit = tuple(float(v) for v in np.broadcast_to(pixel_size_um, (2,))), "um"
+        fmt = "ome-bigtiff" if stored.nbytes > bigtiff_threshold else "imagej"
+        self._write_movie_tiff(stored, fmt, offsets, dz, px, unit, frame_interval, calibration)
+        self._write_movie_zarr(stored, offsets, dz, px, unit, frame_interval, calibration)
+        atomic_write_text(self.movie_json, json.dumps({
+            "hash": hash, "shape": list(stack.shape), "axes": "TZCYX", "dtype": dtype,
+            "value_calibration": calibration, "tiff": fmt,
+            "normal_offsets_um": offsets.tolist(), "pixel_size_um_yx": list(px),
+            "frame_interval_s": frame_interval}))
+
+    def _write_movie_tiff(self, stored, fmt, offsets, dz, px, unit, frame_interval,
+                          calibration) -> None:
+        import tifffile
+
+        res = (1.0 / px[1], 1.0 / px[0])
+        if fmt == "imagej":
+            md: dict = {"axes": "TZCYX", "unit": unit, "spacing": dz,
+                        "zorigin": -float(offsets[0]) / dz if dz > 0 else 0.0}
+            if frame_interval is not None:
+                md["finterval"] = float(frame_interval)
+            if calibration is not None:
+                md.update(imagej_calibration_metadata(calibration["offset"],
+                                                      calibration["scale"]))
+                md["Info"] = json.dumps({"value_calibration": calibration,
+                                         "normal_offsets_um": offsets.tolist()})
+            else:
+                md["Info"] = json.dumps({"normal_offsets_um": offsets.tolist()})
+            kwargs: dict = {"imagej": True, "metadata": md}
+        else:
+            md = {"axes": "TZCYX", "PhysicalSizeZ": dz, "PhysicalSizeZUnit": "µm"}
+            if unit == "um":
+                md.update({"PhysicalSizeX": px[1], "PhysicalSizeXUnit": "µm",
+                           "PhysicalSizeY": px[0], "PhysicalSizeYUnit": "µm"})
+            if frame_interval is not None:
+                md.update({"TimeIncrement": float(frame_interval), "TimeIncrementUnit": "s"})
+            kwargs = {"ome": True, "bigtiff": True, "metadata": md}
+        with atomic_path(self.movie_tiff) as tmp:
+            tifffile.imwrite(tmp, np.ascontiguousarray(stored), resolution=res, **kwargs)
+
+    def _write_movie_zarr(self, stored, offsets, dz, px, unit, frame_interval,
+                          calibration) -> None:
+        import zarr
+
+        t, z, c, y, x = stored.shape
+        space = {"type": "space", "unit": "micrometer"} if unit == "um" else {"type": "space"}
+        with atomic_dir(self.movie_zarr) as tmp:
+            root = zarr.open_group(str(tmp), mode="w", zarr_format=2)
+            arr = root.create_array("0", shape=(t, c, z, y, x), dtype=stored.dtype,
+                                    chunks=(1, 1, 1, y, x))
+            for i in range(t):  # one frame at a time: (Z, C, Y, X) -> (C, Z, Y, X)
+                arr[i] = np.transpose(stored[i], (1, 0, 2, 3))
+            time_axis = {"name": "t", "type": "time"}
+            if frame_interval is not None:
+                time_axis["unit"] = "second"
+            root.attrs["multiscales"] = [{
+                "version": "0.4", "name": self.movie_zarr.stem,
+                "axes": [time_axis, {"name": "c", "type": "channel"},
+                         {"name": "z", "type": "space", "unit": "micrometer"},
+                         {"name": "y", **space}, {"name": "x", **space}],
+                "datasets": [{"path": "0", "coordinateTransformations": [
+                    {"type": "scale", "scale": [float(frame_interval or 1.0), 1.0, dz,
+                                                px[0], px[1]]},
+                    {"type": "translation",
+                     "translation": [0.0, 0.0, float(offsets[0]), 0.0, 0.0]}]}],
+            }]
+            root.attrs["tissuecarto"] = {"value_calibration": calibration,
+                                         "normal_offsets_um": offsets.tolist()}
+
+    # ----------------------------------------------------------------------------- reading
+    def read_run_info(self) -> dict:
+        """``run.json`` as a dict, checked: a ``frames`` list of objects with an integer
+        ``t``.
+
+        Raises
+        ------
+        RunFolderError
+            Naming the file: missing, not JSON, malformed, or written with a newer schema than
+            :data:`RUN_SCHEMA_VERSION`.
+        """
+        f = self.run_json
+        if not f.exists():
+            raise RunFolderError(f"{self.path}: not a movie run folder (no run.json)")
+        try:
+            info = json.loads(f.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise RunFolderError(f"{f}: cannot read run.json: {exc}") from None
+        if not isinstance(info, dict):
+            raise RunFolderError(f"{f}: expected a JSON object, got {type(info).__name__}")
+        schema = info.get("schema", 1)
+        if isinstance(schema, bool) or not isinstance(schema, int) or schema < 1:
+            raise RunFolderError(f"{f}: 'schema' must be a positive integer, got {schema!r}")
+        if schema > RUN_SCHEMA_VERSION:
+            from .. import __version__
+
+            raise RunFolderError(
+                f"{f}: written with run-folder schema {schema}, newer than this tissuecarto "
+                f"({__version__}) reads (schema {RUN_SCHEMA_VERSION}); update tissuecarto")
+        frames = info.get("frames")
+        if not isinstance(frames, list) or not frames:
+            raise RunFolderError(f"{f}: 'frames' must be a non-empty list")
+        for i, fr in enumerate(frames):
+            if not isinstance(fr, dict):
+                raise RunFolderError(f"{f}: frames[{i}] must be an object, got {fr!r}")
+            t = fr.get("t")
+            if isinstance(t, bool) or not isinstance(t, int):
+                raise RunFolderError(f"{f}: frames[{i}] needs an integer time index 't', "
+                                     f"got {t!r}")
+        keys = info.get("keyframes", [])
+        if not isinstance(keys, list) or any(
+                not isinstance(k, dict) or not isinstance(k.get("t"), int) for k in keys):
+            raise RunFolderError(f"{f}: 'keyframes' must be a list of objects with an "
+                                 "integer 't'")
+        info["schema"] = schema
+        return info
+
+    def times(self) -> list[int]:
+        """The frames' time indices, in run.json's order."""
+        return [int(fr["t"]) for fr in self.read_run_info()["frames"]]
+
+    def keyframe_times(self) -> list[int]:
+        """The keyframes' time indices."""
+        return [int(k["t"]) for k in self.read_run_info().get("keyframes", [])]
+
+    def resolve(self, p: str | os.PathLike | None) -> Path | None:
+        """A path from run.json: absolute as written, relative ones from the run folder."""
+        if p is None:
+            return None
+        q = Path(os.path.expanduser(str(p)))
+        return q if q.is_absolute() else self.path / q
+
+    def wrap_hash(self, t: int) -> str | None:
+        """The hash in frame ``t``'s wrap sidecar; None if its OBJ or sidecar is missing."""
+        side = _read_json(self.wrap_sidecar_path(t))
+        if not isinstance(side, dict) or not self.wrap_mesh_path(t).exists():
+            return None
+        return side.get("hash")
+
+    def read_wrap(self, t: int):
+        """Frame ``t``'s wrapped mesh and its report.
+
+        Returns
+        -------
+        mesh : Mesh
+        report : dict
+            The sidecar's ``report`` (empty if the sidecar is missing).
+
+        Raises
+        ------
+        RunFolderError
+            If the OBJ is missing, or the sidecar is unreadable.
+        """
+        from .mesh_files import read_mesh
+
+        obj, side = self.wrap_mesh_path(t), self.wrap_sidecar_path(t)
+        if not obj.exists():
+            raise RunFolderError(f"{self.path}: frame {t} has no wrapped mesh: {obj} is missing")
+        report: dict = {}
+        if side.exists():
+            meta = _read_json(side)
+            if not isinstance(meta, dict) or not isinstance(meta.get("report", {}), dict):
+                raise RunFolderError(f"{side}: cannot read the wrap's sidecar")
+            report = meta.get("report", {})
+        return read_mesh(obj).replace(name=f"frame_{int(t):04d}"), report
+
+    def projection_sidecar(self, t: int) -> dict | None:
+        """Frame ``t``'s projection sidecar; None if it is missing or unreadable."""
+        meta = _read_json(self.projection_paths(t)["json"])
+        return meta if isinstance(meta, dict) else None
+
+    def _projection_extra(self, t: int) -> dict | None:
+        files = self.projection_paths(t)
+        if not all(files[k].exists() for k in _PROJECTION_FILES):
+            return None
+        meta = self.projection_sidecar(t)
+        if meta is None:
+            return None
+        extra = meta.get("extra")
+        return extra if isinstance(extra, dict) else {}
+
+    def projection_hash(self, t: int) -> str | None:
+        """The ``tissuecarto_hash`` in frame ``t``'s projection sidecar; None if any of the
+        frame's projection files is missing."""
+        extra = self._projection_extra(t)
+        return None if extra is None else extra.get("tissuecarto_hash")
+
+    def projection_seconds(self, t: int) -> float | None:
+        """Seconds frame ``t``'s projection took (from its sidecar), or None."""
+        extra = self._projection_extra(t)
+        s = None if extra is None else extra.get("seconds")
+        return None if s is None else float(s)
+
+    def read_projection(self, t: int) -> np.ndarray:
+        """Frame ``t``'s projection, (Z = layers, C = channels, Y, X) float32 true values
+        (a uint16 file is scaled back by its calibration, NaN restored).
+
+        Raises
+        ------
+        RunFolderError
+            If the file is missing or not a Z, C, Y, X hyperstack.
+        """
+        import tifffile
+
+        path = self.projection_paths(t)["projection"]
+        if not path.exists():
+            raise RunFolderError(f"{self.path}: frame {t} has no projection: {path} is missing")
+        try:
+            data, axes, _ = read_imagej_values(path)
+        except (OSError, ValueError, KeyError, IndexError, tifffile.TiffFileError) as exc:
+            raise RunFolderError(f"{path}: cannot read projection TIFF: {exc}") from None
+        return to_zcyx(data, axes, path)
+
+    def projection_pixel_size(self, times=None) -> tuple[float, float] | None:
+        """Median UV pixel size (µm; rows, columns) over the frames' projection sidecars
+        (``times``: default all), or None where no sidecar records one."""
+        times = self.times() if times is None else times
+        sizes = [m["uv_pixel_size_um_yx"] for t in times
+                 if (m := self.projection_sidecar(t)) is not None
+                 and isinstance(m.get("uv_pixel_size_um_yx"), list)]
+        if not sizes:
+            return None
+        med = np.median(np.asarray(sizes, dtype=np.float64), axis=0)
+        return float(med[0]), float(med[1])
+
+    def movie_info(self) -> dict | None:
+        """``movie.json``; None if it is missing or unreadable."""
+        meta = _read_json(self.movie_json)
+        return meta if isinstance(meta, dict) else None
+
+    def movie_hash(self) -> str | None:
+        """The hash in ``movie.json``; None if it, movie.tif or movie.ome.zarr is missing."""
+        meta = self.movie_info()
+        if meta is None or not self.movie_tiff.exists() or not self.movie_zarr.exists():
+            return None
+        return meta.get("hash")
+
+    def read_report(self) -> dict | None:
+        """``report.json``, or None where no report was written.
+
+        Raises
+        ------
+        RunFolderError
+            If the file exists but is not a JSON object.
+        """
+        f = self.report_json
+        if not f.exists():
+            return None
+        try:
+            rep = json.loads(f.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise RunFolderError(f"{f}: cannot read report.json: {exc}") from None
+        if not isinstance(rep, dict):
+            raise RunFolderError(f"{f}: expected a JSON object")
+        return rep
+
+
+def to_zcyx(data: np.ndarray, axes: str, path: Path | str = "") -> np.ndarray:
+    """A projection TIFF's series (tifffile axes, upper case) as (Z, C, Y, X) float32;
+    missing Z or C axes become length 1.
+
+    Raises
+    ------
+    RunFolderError
+        Naming ``path`` if the axes are other than Z, C, Y, X (and T or S of size 1).
+    """
+    axes = axes.upper().replace("Q", "Z").replace("I", "Z")
+    if "S" in axes and "C" not in axes:
+        axes = axes.replace("S", "C")
+    for a in ("T", "S"):
+        if a in axes:
+            i = axes.index(a)
+            if data.shape[i] != 1:
+                raise RunFolderError(f"{path}: a projection has no {a} axis (got {axes!r}, "
+                                     f"shape {data.shape})")
+            data = np.take(data, 0, axis=i)
+            axes = axes.replace(a, "")
+    for a in "CZ":
+        if a not in axes:
+            data = data[None]
+            axes = a + axes
+    if sorted(axes) != sorted("ZCYX"):
+        raise RunFolderError(f"{path}: cannot read axes {axes!r} as Z, C, Y, X")
+    return np.ascontiguousarray(np.transpose(data, [axes.index(a) for a in "ZCYX"]),
+                                dtype=np.float32)
