@@ -173,20 +173,22 @@ def _read_movie_tiff(path: Path) -> tuple[np.ndarray, dict]:
     from ..io.runfolder import RunFolder
     from ._runfolder import _imagej_scale
 
-    data, axes, ij = read_imagej_values(path)
     with tifffile.TiffFile(path) as tf:
         scale, unit = _imagej_scale(tf)
+        imagej = tf.is_imagej
     movie = RunFolder(path.parent).movie_info() if path.name == "movie.tif" else None
-    info = {}
-    if isinstance(ij.get("Info"), str):
+    offsets = None
+    if imagej or movie is None:
+        data, axes, ij = read_imagej_values(path)
         try:
-            info = json.loads(ij["Info"])
-        except json.JSONDecodeError:
-            info = {}
-    offsets = info.get("normal_offsets_um") if isinstance(info, dict) else None
-    if not ij and movie is not None:  # the BigTIFF OME-TIFF: calibration in movie.json
+            offsets = json.loads(ij.get("Info", "{}")).get("normal_offsets_um")
+        except (json.JSONDecodeError, AttributeError):
+            offsets = None
+    else:  # the BigTIFF OME-TIFF: value calibration and offsets in movie.json
+        with tifffile.TiffFile(path) as tf:
+            axes, data = tf.series[0].axes.upper(), tf.series[0].asarray()
         cal = movie.get("value_calibration")
-        if cal and data.dtype != np.float32:
+        if cal and data.dtype == np.uint16:
             data = decode_uint16(data, cal["offset"], cal["scale"], cal.get("nan_code", 0))
         offsets = movie.get("normal_offsets_um")
         if offsets and len(offsets) > 1:
