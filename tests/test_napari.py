@@ -167,13 +167,9 @@ def _shell_volume(mesh: Mesh, shape, voxel, width=2.5) -> np.ndarray:
 
 def _write_projection(proj, out: Path, t: int) -> None:
     """Frame t's projection files under the run folder's names, by the package's writer."""
-    from tissuecarto.io.outputs import write_projection
+    from tissuecarto.io import RunFolder
 
-    d = out / "projections"
-    got = write_projection(proj, d / f"frame_{t:04d}")
-    os.replace(got["projection"], d / f"frame_{t:04d}.tif")
-    os.replace(got["json"], d / f"frame_{t:04d}.json")
-    assert got["positions"] == d / f"frame_{t:04d}_positions.tif"
+    RunFolder(out).write_projection(t, proj, {"t": t})
 
 
 @pytest.fixture(scope="module")

@@ -75,3 +75,48 @@ def test_uv_pixel_size_ignores_nan():
     p = _projection().positions
     assert uv_pixel_size(p) == pytest.approx((0.25, 0.5))
     assert uv_pixel_size(np.full((3, 4, 4), np.nan)) == (1.0, 1.0)
+
+
+# ---------------------------------------------------------------------------- the report
+def _report_frames(flips):
+    return [{"t": t, "regime": "rigid", "keyframe": 0, "flipped_uv": f,
+             "fidelity": {"wrapped_to_target": {"p95": 0.1, "max": 0.2},
+                          "target_to_wrapped": {"p95": 0.1, "max": 0.3}},
+             "distortion": {"median": 0.0, "p95": 0.0},
+             "timings": {"wrap": 0.1, "project": 0.2}} for t, f in enumerate(flips)]
+
+
+def test_flip_panel_draws_counts_or_says_there_are_none():
+    from tissuecarto.report import _draw_flips, _figure
+
+    for flips, kind, n_bars in (([0, 3, 0], "bars", 3), ([0, 0, 0], "none", 0),
+                                ([None, None, None], "unmeasured", 0)):
+        ax = _figure(3, 2).subplots()
+        assert _draw_flips(ax, _report_frames(flips)) == kind
+        assert len(ax.patches) == n_bars
+        if kind == "bars":
+            assert [p.get_height() for p in ax.patches] == [0, 3, 0]
+            assert [t.get_text() for t in ax.texts] == ["0", "3", "0"]
+        else:
+            assert len(ax.texts) == 1 and "flipped UV triangles" in ax.texts[0].get_text()
+
+
+def test_report_montage_for_one_channel(tmp_path):
+    """movie.tif drops a channel axis of one, so the montage used to be missing: it now reads
+    the frames through RunFolder, whatever the channels and the stored dtype."""
+    from tissuecarto.io import RunFolder
+    from tissuecarto.movie import MovieRun
+    from tissuecarto.report import write_report
+
+    for channels, dtype in ((1, "float32"), (2, "uint16")):
+        rf = RunFolder(tmp_path / f"c{channels}").create()
+        for t in range(3):
+            rf.write_projection(t, _projection(channels=channels), {"t": t}, dtype=dtype)
+        assert tifffile.imread(rf.projection_paths(0)["projection"]).ndim == 2 + channels
+        paths = write_report(MovieRun(rf.path, _report_frames([0, 0, 0]), {}), None)
+        assert paths["montage"] == rf.plots_dir / "montage.png" and paths["montage"].exists()
+        assert "alt='montage'" in rf.report_html.read_text()
+    empty = RunFolder(tmp_path / "none").create()
+    with pytest.warns(UserWarning, match="no projection montage: .*frame_0000.tif is missing"):
+        paths = write_report(MovieRun(empty.path, _report_frames([0]), {}), None)
+    assert "montage" not in paths

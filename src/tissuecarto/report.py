@@ -66,9 +66,7 @@ def plot_metrics(frames: list[dict]) -> bytes:
     ax.set_title("fidelity (distance to the frame's surface)")
     ax.set_ylabel("µm")
     ax.legend(fontsize=7)
-    ax = axs[0, 1]
-    ax.bar(t, [_get(f, "flipped_uv", default=0) for f in frames], color="C1")
-    ax.set_title("flipped UV triangles")
+    _draw_flips(axs[0, 1], frames)
     ax = axs[1, 0]
     ax.plot(t, [_get(f, "distortion", "median") for f in frames], marker=".", label="median")
     ax.plot(t, [_get(f, "distortion", "p95") for f in frames], marker=".", label="p95")
@@ -86,6 +84,27 @@ def plot_metrics(frames: list[dict]) -> bytes:
         a.set_xlabel("frame t")
     fig.tight_layout()
     return _png(fig)
+
+
+def _draw_flips(ax, frames: list[dict]) -> str:
+    """The flipped-UV-triangles panel: bars with their counts where any frame has some
+    (``"bars"``), else a line saying there are none (``"none"``) or that no frame measured
+    them (``"unmeasured"``); an all-zero bar chart would look empty."""
+    t = np.array([f["t"] for f in frames])
+    n = np.array([_get(f, "flipped_uv", default=np.nan) for f in frames], dtype=float)
+    ax.set_title("flipped UV triangles")
+    if np.nansum(n) > 0:
+        bars = ax.bar(t, np.nan_to_num(n), color="C1")
+        ax.bar_label(bars, labels=[("" if not np.isfinite(v) else f"{int(v)}") for v in n],
+                     fontsize=7)
+        ax.set_ylabel("triangles")
+        return "bars"
+    kind = "none" if np.isfinite(n).any() else "unmeasured"
+    msg = ("no flipped UV triangles in any frame" if kind == "none"
+           else "flipped UV triangles not measured")
+    ax.text(0.5, 0.5, msg, ha="center", va="center", transform=ax.transAxes)
+    ax.set_yticks([])
+    return kind
 
 
 def projection_montage(stack: np.ndarray, times: list[int], max_frames: int = 10,
@@ -201,9 +220,8 @@ def write_report(run, cfg=None, extra: dict | None = None) -> dict[str, Path]:
     dict of Path
         ``json``, ``html`` and the plots.
     """
-    import tifffile
-
     from . import __version__
+    from .io.runfolder import RunFolder, RunFolderError
 
     out = Path(run.output)
     frames = run.frames
@@ -215,11 +233,14 @@ def write_report(run, cfg=None, extra: dict | None = None) -> dict[str, Path]:
                                                                         default=str))}
     plots: dict[str, bytes] = {"metrics": plot_metrics(frames)}
     times = [f["t"] for f in frames]
-    movie = out / "movie.tif"
-    if movie.exists():
-        stack = tifffile.imread(movie)
-        if stack.ndim == 5:
-            plots["montage"] = projection_montage(stack, times)
+    try:  # (T, Z, C, Y, X) true values; movie.tif drops a channel axis of one
+        stack = np.stack([RunFolder(out).read_projection(t) for t in times])
+    except (RunFolderError, ValueError) as exc:
+        import warnings
+
+        warnings.warn(f"report: no projection montage: {exc}", UserWarning, stacklevel=2)
+    else:
+        plots["montage"] = projection_montage(stack, times)
     wrapped = [run.wrapped[t] for t in times if t in run.wrapped]
     if wrapped:
         pick = sorted(set(np.linspace(0, len(wrapped) - 1, min(3, len(wrapped)))
