@@ -212,9 +212,13 @@ def _modes(root: Path) -> dict[str, int]:
 @pytest.mark.parametrize("umask, file_mode, dir_mode", [(0o022, 0o644, 0o755),
                                                          (0o027, 0o640, 0o750)])
 def test_outputs_follow_the_umask(tmp_path, umask, file_mode, dir_mode):
+    from tissuecarto.movie import MovieRun
+    from tissuecarto.report import write_report
+
     old = os.umask(umask)
     try:
-        _write_run(tmp_path / "out", times=(0, 1), dtype="uint16")
+        rf, _, _ = _write_run(tmp_path / "out", times=(0, 1), dtype="uint16")
+        write_report(MovieRun(rf.path, [{"t": 0, "regime": "fixed"}, {"t": 1}], {}))
         with atomic_dir(tmp_path / "folder") as d:
             (d / "a.txt").write_text("x")
         write_projection(_projection(0), tmp_path / "cli" / "p")
@@ -224,6 +228,7 @@ def test_outputs_follow_the_umask(tmp_path, umask, file_mode, dir_mode):
     files = {k: m for k, m in modes.items() if (tmp_path / k).is_file()}
     dirs = {k: m for k, m in modes.items() if (tmp_path / k).is_dir()}
     assert len(files) > 15 and "out/movie.ome.zarr/0/.zarray" in files
+    assert {"out/report.html", "out/plots/montage.png", "cli/p_projection.tif"} <= set(files)
     assert set(files.values()) == {file_mode}, files
     assert set(dirs.values()) == {dir_mode}, dirs
     assert not [k for k in modes if ".part" in k or ".old" in k]

@@ -11,10 +11,8 @@ from __future__ import annotations
 import json
 import os
 import warnings
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -103,21 +101,23 @@ class MovieRun:
         missing = [t for t, p in zip(self.times, self.image_paths) if p is None or not p.exists()]
         if missing:
             raise RunFolderError(f"{self.path / 'run.json'}: no image file for frames {missing}")
-        first = read_volume_file(self.image_paths[0], self.voxel_size)
+        axes = (self.config.get("config") or {}).get("axes")
+        first = read_volume_file(self.image_paths[0], self.voxel_size, axes)
         try:
             import dask
             import dask.array as da
         except ImportError:
             lazy = False
         if not lazy:
-            vols = [first] + [read_volume_file(p, self.voxel_size) for p in self.image_paths[1:]]
+            vols = [first] + [read_volume_file(p, self.voxel_size, axes)
+                              for p in self.image_paths[1:]]
             shapes = {v.shape for v in vols}
             if len(shapes) > 1:
                 raise RunFolderError(f"{self.path}: frame volumes differ in shape: {shapes}")
             return np.stack(vols)
         parts = [da.from_array(first, chunks=first.shape)]
         for p in self.image_paths[1:]:
-            d = dask.delayed(read_volume_file)(p, self.voxel_size)
+            d = dask.delayed(read_volume_file)(p, self.voxel_size, axes)
             parts.append(da.from_delayed(d, shape=first.shape, dtype=first.dtype))
         return da.stack(parts)
 
@@ -273,45 +273,22 @@ def _projection_meta(path: Path, n_layers: int) -> dict:
     return {"scale": scale, "unit": unit, "offsets": offsets, "sidecar": sidecar}
 
 
-def _reader_for_volumes() -> Callable[..., Any] | None:
-    try:
-        from ..io import volumes  # engineer A's module, when it exists
-    except ImportError:
-        return None
-    return getattr(volumes, "read_volume", None)
+def read_volume_file(path: str | os.PathLike, voxel_size=None, axes: str | None = None
+                     ) -> np.ndarray:
+    """One frame's volume as (C, Z, Y, X) float32, by :func:`tissuecarto.io.volumes.read_volume`
+    (TIFF, HDF5, Zarr; ``axes`` as in the movie's configuration).
 
-
-def read_volume_file(path: str | os.PathLike, voxel_size=None) -> np.ndarray:
-    """One frame's volume as (C, Z, Y, X) float32.
-
-    Uses :func:`tissuecarto.io.volumes.read_volume` where the package has it (TIFF, HDF5,
-    Zarr); otherwise reads TIFF with tifffile (ZYX, CZYX or ImageJ ZCYX).
+    Raises
+    ------
+    RunFolderError
+        If the file cannot be read as a volume.
     """
-    path = Path(path)
-    reader = _reader_for_volumes()
-    if reader is not None:
-        try:
-            res = reader(path, voxel_size=None if voxel_size is None else tuple(voxel_size))
-        except TypeError:
-            res = reader(path)
-        data = getattr(res, "data", res[0] if isinstance(res, tuple) else res)
-        data = np.asarray(data, dtype=np.float32)
-    else:
-        import tifffile
+    from ..errors import VolumeFormatError
+    from ..io.volumes import read_volume
 
-        try:
-            with tifffile.TiffFile(path) as tf:
-                series = tf.series[0]
-                axes = series.axes.upper()
-                data = series.asarray()
-        except (OSError, ValueError, IndexError, tifffile.TiffFileError) as exc:
-            raise RunFolderError(f"{path}: cannot read volume: {exc}") from None
-        if "C" in axes and len(axes) == data.ndim:
-            data = np.moveaxis(data, axes.index("C"), 0)
-        data = np.asarray(data, dtype=np.float32)
-    if data.ndim == 3:
-        data = data[None]
-    if data.ndim != 4:
-        raise RunFolderError(f"{path}: a volume must be (z, y, x) or (c, z, y, x), got shape "
-                             f"{data.shape}")
-    return data
+    try:
+        vol = read_volume(path, axes=axes,
+                          voxel_size=None if voxel_size is None else tuple(voxel_size))
+    except (OSError, VolumeFormatError) as exc:
+        raise RunFolderError(f"{path}: cannot read volume: {exc}") from None
+    return np.asarray(vol.data, dtype=np.float32)
