@@ -289,6 +289,9 @@ def test_uint16_encoding_round_trips_within_half_a_step():
     assert np.isnan(back[0, 0]) and np.isnan(back[1, 2])
     fin = np.isfinite(x)
     assert np.abs(back[fin] - x[fin]).max() <= scale / 2 + 1e-6
+    parts = [encode_uint16(x[i], (-3.0, 7.0)) for i in range(2)]  # a movie, frame by frame
+    np.testing.assert_array_equal(np.stack([p[0] for p in parts]), stored)
+    assert parts[0][1:] == parts[1][1:] == pytest.approx((offset, scale))
     flat, _, s = encode_uint16(np.full(4, 2.0))  # constant data: one code, scale 1
     assert s == 1.0 and np.all(flat == 1)
     assert np.all(encode_uint16(np.full(3, np.nan))[0] == 0)

@@ -61,13 +61,29 @@ def check_dtype(dtype) -> str:
     return name
 
 
-def encode_uint16(data: np.ndarray) -> tuple[np.ndarray, float, float]:
+def finite_range(data: np.ndarray) -> tuple[float, float]:
+    """(min, max) of the finite values of ``data``; (0, 0) where there are none."""
+    x = np.asarray(data)
+    finite = np.isfinite(x)
+    if finite.all():
+        return (float(x.min()), float(x.max())) if x.size else (0.0, 0.0)
+    if not finite.any():
+        return 0.0, 0.0
+    masked = np.where(finite, x, np.nan)
+    return float(np.nanmin(masked)), float(np.nanmax(masked))
+
+
+def encode_uint16(data: np.ndarray, limits: tuple[float, float] | None = None
+                  ) -> tuple[np.ndarray, float, float]:
     """Store float data as uint16 with a linear calibration.
 
     Parameters
     ----------
     data : array of float
         Any shape; NaN where there is no value.
+    limits : (lo, hi), optional
+        The range that the codes span (default: the finite min and max of ``data``); give the
+        same limits to encode parts of one array (the frames of a movie) alike.
 
     Returns
     -------
@@ -75,26 +91,28 @@ def encode_uint16(data: np.ndarray) -> tuple[np.ndarray, float, float]:
         ``NAN_CODE`` (0) where ``data`` is NaN (or infinite), else 1..65535.
     offset, scale : float
         ``value = offset + scale * stored`` for stored >= 1 (ImageJ's straight-line calibration
-        ``c0``, ``c1``). The finite range [min, max] spans the 65535 codes, so the rounding
-        error is at most ``scale / 2`` = (max - min) / 131068.
+        ``c0``, ``c1``). The range [lo, hi] spans the 65535 codes, so the rounding error is at
+        most ``scale / 2`` = (hi - lo) / 131068 (plus float32 rounding of the values).
     """
-    x = np.asarray(data, dtype=np.float64)
-    finite = np.isfinite(x)
-    if finite.any():
-        lo, hi = float(x[finite].min()), float(x[finite].max())
-    else:
-        lo, hi = 0.0, 0.0
+    x = np.asarray(data, dtype=np.float32)
+    lo, hi = finite_range(x) if limits is None else (float(limits[0]), float(limits[1]))
     scale = (hi - lo) / _CODES if hi > lo else 1.0
-    stored = np.zeros(x.shape, dtype=np.uint16)
-    stored[finite] = np.clip(np.rint((x[finite] - lo) / scale) + 1, 1, 65535).astype(np.uint16)
-    return stored, lo - scale, scale
+    q = x - np.float32(lo)  # float32: its rounding is < 0.01 of a code
+    q *= np.float32(1.0 / scale)
+    np.rint(q, out=q)
+    q += np.float32(1.0)
+    np.clip(q, 1, 65535, out=q)
+    q[~np.isfinite(x)] = NAN_CODE
+    return q.astype(np.uint16), lo - scale, scale
 
 
 def decode_uint16(stored: np.ndarray, offset: float, scale: float,
                   nan_code: int | None = NAN_CODE) -> np.ndarray:
     """The float32 values of :func:`encode_uint16`'s output (``nan_code`` back to NaN)."""
     s = np.asarray(stored)
-    out = (offset + scale * s.astype(np.float64)).astype(np.float32)
+    out = s.astype(np.float32)
+    out *= np.float32(scale)
+    out += np.float32(offset)
     if nan_code is not None:
         out[s == nan_code] = np.nan
     return out

@@ -40,6 +40,7 @@ from .atomic import atomic_dir, atomic_path, atomic_write_text
 from .outputs import (
     check_dtype,
     encode_uint16,
+    finite_range,
     imagej_calibration_metadata,
     read_imagej_values,
     value_calibration,
@@ -220,8 +221,12 @@ class RunFolder:
         offsets = np.asarray(offsets, dtype=np.float64).reshape(-1)
         if len(offsets) != stack.shape[1]:
             raise ValueError(f"write_movie: {len(offsets)} offsets for {stack.shape[1]} layers")
-        if dtype == "uint16":
-            stored, c0, c1 = encode_uint16(stack)
+        if dtype == "uint16":  # one calibration for the movie, encoded a frame at a time
+            limits = finite_range(stack)
+            stored = np.empty(stack.shape, dtype=np.uint16)
+            c0, c1 = limits[0] - 1.0, 1.0  # (no frames)
+            for i in range(len(stack)):
+                stored[i], c0, c1 = encode_uint16(stack[i], limits)
             calibration = value_calibration(c0, c1)
         else:
             stored, calibration = np.asarray(stack, dtype=np.float32), None
