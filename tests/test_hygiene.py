@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from _shapes import grid_disk, icosphere, signed_volume, uv_sphere
@@ -174,7 +176,7 @@ def test_non_manifold_edge_detected():
     d = diagnose_mesh(m)
     assert d.non_manifold_edges == 1
     assert any(line.startswith("1 non-manifold edge") for line in d.problems())
-    assert "1 non-manifold edge" in topology_causes(d)
+    assert "1 non-manifold edge (in more than two faces)" in topology_causes(d)
 
 
 def test_inside_out_detected_and_turned_outward():
@@ -244,8 +246,6 @@ def test_surface_for_fitting_whatever_the_file():
 
 
 def test_as_dict_is_plain():
-    import json
-
     d = diagnose_mesh(icosphere(1), reference=icosphere(1)).as_dict()
     assert json.loads(json.dumps(d))["problems"] == []
     assert d["opposite_winding"] is False
@@ -343,3 +343,139 @@ def test_meshlab_style_obj_with_duplicate_vertex(tmp_path):
     out, rep = clean_mesh(mesh)
     assert out.n_vertices == 4 and rep["duplicates_merged"] == 1
     np.testing.assert_array_equal(out.uv[out.uv_faces], mesh.uv[mesh.uv_faces])
+
+
+# ----------------------------------------------------------------------------------------------
+# tissuecarto info: lists each defect; --fix writes the repaired copy
+# ----------------------------------------------------------------------------------------------
+
+def _run_cli(argv, capsys):
+    from tissuecarto.cli import main
+
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _defective_mesh() -> Mesh:
+    """Inside out, split along one face's vertices, one stray vertex, one zero-area face, one
+    small extra component; UV map a function of position."""
+    s = _with_uv(icosphere(2))
+    inv = s.replace(faces=s.faces[:, ::-1], uv_faces=s.uv_faces[:, ::-1])
+    n = inv.n_vertices
+    f = inv.faces.copy()
+    dup = f[0].copy()
+    f[0] = [n, n + 1, n + 2]  # face 0 on its own copies of its vertices
+    small = icosphere(0)
+    sv = small.vertices * 0.1 + [3.0, 0, 0]
+    v = np.vstack([inv.vertices, inv.vertices[dup], [[9.0, 9.0, 9.0]], sv])
+    fs = small.faces[:, ::-1] + n + 4
+    faces = np.vstack([f, [[1, 1, 2]], fs])
+    m = Mesh(v, faces, _uv_of(v), faces.copy(), name="bad")
+    return m
+
+
+def test_info_lists_each_defect(tmp_path, capsys):
+    p = tmp_path / "bad.obj"
+    write_mesh(_defective_mesh(), p)
+    code, out, err = _run_cli(["info", p], capsys)
+    assert code == 0, err
+    assert "defects         5" in out
+    for start in ("  - 1 unused vertex", "  - 3 duplicate vertices", "  - 1 zero-area face",
+                  "  - 1 extra component besides the largest (20 faces)", "  - inside out"):
+        assert start in out, (start, out)
+    code, out, _ = _run_cli(["info", p, "--json"], capsys)
+    d = json.loads(out)["defects"]
+    assert d["unused_vertices"] == 1 and d["duplicate_vertices"] == 3
+    assert d["zero_area_faces"] == 1 and d["small_component_faces"] == 20
+    assert d["inside_out"] and d["components"] == 2
+    # a clean mesh says so
+    write_mesh(icosphere(1), tmp_path / "ok.obj")
+    assert "defects         none" in _run_cli(["info", tmp_path / "ok.obj"], capsys)[1]
+
+
+def test_info_reference_reports_opposite_winding(tmp_path, capsys):
+    key, frame = tmp_path / "key.obj", tmp_path / "frame.obj"
+    write_mesh(icosphere(2), key)
+    f = uv_sphere(10, 20)
+    write_mesh(f.replace(faces=f.faces[:, ::-1]), frame)
+    code, out, _ = _run_cli(["info", frame, "--reference", key], capsys)
+    assert code == 0 and "opposite to the reference" in out
+
+
+def test_info_fix_writes_repaired_copy_with_uv(tmp_path, capsys):
+    p, out_obj = tmp_path / "bad.obj", tmp_path / "fixed.obj"
+    write_mesh(_defective_mesh(), p)
+    code, out, err = _run_cli(["info", p, "--fix", out_obj], capsys)
+    assert code == 0, err
+    assert f"fixed           {out_obj}" in out
+    fixed = read_mesh(out_obj)
+    assert diagnose_mesh(fixed).ok
+    assert fixed.n_vertices == icosphere(2).n_vertices and fixed.n_faces == icosphere(2).n_faces
+    assert signed_volume(fixed) > 0
+    _assert_uv_follows_positions(fixed)
+    code, out, _ = _run_cli(["info", p, "--fix", tmp_path / "f2.obj", "--json"], capsys)
+    fix = json.loads(out)["fix"]
+    assert fix["duplicates_merged"] == 3 and fix["unused_vertices_dropped"] >= 1
+    assert fix["component_faces_dropped"] == 20 and fix["faces_flipped"] == icosphere(2).n_faces
+    assert fix["after"]["problems"] == []
+
+
+def test_info_fix_bad_input_is_one_line_exit_2_nothing_written(tmp_path, capsys):
+    bad = tmp_path / "bad.obj"
+    bad.write_text("v 0 0 0\nv 1 0 0\nf 1 2 9\n")
+    out_obj = tmp_path / "out.obj"
+    code, out, err = _run_cli(["info", bad, "--fix", out_obj], capsys)
+    assert code == 2 and out == "" and err.count("\n") == 1 and "bad.obj" in err
+    assert not out_obj.exists()
+    good = tmp_path / "good.obj"
+    write_mesh(icosphere(1), good)
+    code, out, err = _run_cli(["info", good, "--fix", tmp_path / "out.nosuchformat"], capsys)
+    assert code == 2 and out == "" and err.count("\n") == 1 and "Traceback" not in err
+    assert list(tmp_path.glob("*out.nosuchformat*")) == []
+
+
+# ----------------------------------------------------------------------------------------------
+# genus messages name the real cause
+# ----------------------------------------------------------------------------------------------
+
+def test_genus_messages_name_the_cause():
+    from _shapes import torus
+
+    from tissuecarto.hygiene import MeshTopologyError
+    from tissuecarto.moebius import wrap_moebius
+    from tissuecarto.parametrize import map_to_sphere
+
+    s = icosphere(2)
+    stray = Mesh(np.vstack([s.vertices, [[5.0, 5.0, 5.0]]]), s.faces, name="keyframe")
+    for call in (lambda: map_to_sphere(stray), lambda: wrap_moebius(stray, s)):
+        with pytest.raises(MeshTopologyError) as exc:
+            call()
+        msg = str(exc.value)
+        assert "mesh 'keyframe' has 1 unused vertex" in msg and "drop_unused_vertices" in msg
+        assert "genus -1" not in msg
+    two = Mesh(np.vstack([s.vertices, s.vertices + 5.0]), np.vstack([s.faces, s.faces + s.n_vertices]),
+               name="two")
+    with pytest.raises(MeshTopologyError, match="mesh 'two' has 2 components"):
+        wrap_moebius(two, s)
+    with pytest.raises(MeshTopologyError, match="1 handle \\(genus 1"):
+        map_to_sphere(torus())
+    with pytest.raises(MeshTopologyError, match="not closed genus 0.*1 boundary loop"):
+        map_to_sphere(grid_disk(6))
+    cut = _split_faces(s).replace(name="cut")
+    with pytest.raises(MeshTopologyError, match="duplicate vertices that cut the surface"):
+        map_to_sphere(cut)
+    # the CLI prints it as one line with exit code 2 (a TissuecartoError)
+    from tissuecarto.errors import TissuecartoError
+
+    assert issubclass(MeshTopologyError, TissuecartoError)
+    assert issubclass(MeshTopologyError, ValueError)
+
+
+def test_uv_islands_with_unused_uv_vertices():
+    from tissuecarto.uv import uv_islands
+
+    d = grid_disk(4)
+    uv = np.vstack([[[9.0, 9.0]], d.vertices[:, :2]])  # an unused UV vertex first
+    m = d.replace(uv=uv, uv_faces=d.faces + 1)
+    np.testing.assert_array_equal(uv_islands(m), np.zeros(d.n_faces, int))

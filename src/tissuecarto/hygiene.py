@@ -29,10 +29,13 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .errors import TissuecartoError
 from .mesh import Mesh
 
 __all__ = [
     "MeshDefects",
+    "MeshTopologyError",
+    "check_genus_zero",
     "clean_mesh",
     "diagnose_mesh",
     "drop_unused_vertices",
@@ -342,26 +345,87 @@ def diagnose_mesh(mesh: Mesh, *, reference: Mesh | None = None,
     )
 
 
-def topology_causes(defects: MeshDefects) -> list[str]:
-    """What in a mesh's topology stands between it and a closed genus-0 surface, in words
-    (for the messages of maps that need a sphere or a disk)."""
+def topology_causes(defects: MeshDefects, *, max_boundary_loops: float = 0) -> list[str]:
+    """What in a mesh's topology stands between it and a connected genus-0 surface with at most
+    ``max_boundary_loops`` boundary loops, in words (for the messages of maps that need a
+    sphere, a disk or an annulus)."""
     causes = []
     if defects.unused_vertices:
+        it = "it" if defects.unused_vertices == 1 else "them"
         causes.append(f"{_plural(defects.unused_vertices, 'unused vertex', 'unused vertices')}"
-                      f" (drop them: tissuecarto.hygiene.drop_unused_vertices)")
+                      f" (no face uses {it}; drop {it} with "
+                      f"tissuecarto.hygiene.drop_unused_vertices)")
     if defects.duplicate_vertices:
         causes.append(f"{_plural(defects.duplicate_vertices, 'duplicate vertex', 'duplicate vertices')}"
-                      f" that cut the surface (merge them: clean_mesh or info --fix)")
+                      f" that cut the surface (merge them with tissuecarto.hygiene.clean_mesh or "
+                      f"tissuecarto info --fix)")
     if defects.components > 1:
-        causes.append(f"{defects.components} components")
-    if defects.boundary_loops:
+        causes.append(f"{defects.components} components (the largest has all but "
+                      f"{_plural(defects.small_component_faces, 'face')})")
+    if defects.boundary_loops > max_boundary_loops:
         causes.append(_plural(defects.boundary_loops, "boundary loop"))
     if defects.non_manifold_edges:
-        causes.append(_plural(defects.non_manifold_edges, "non-manifold edge"))
+        causes.append(f"{_plural(defects.non_manifold_edges, 'non-manifold edge')} (in more "
+                      f"than two faces)")
     if defects.genus > 0:
         causes.append(f"{_plural(defects.genus, 'handle')} (genus {defects.genus} on the used "
                       f"vertices)")
     return causes
+
+
+class MeshTopologyError(TissuecartoError, ValueError):
+    """A mesh's topology does not suit a map (sphere, disk, annulus); the message says why."""
+
+
+def check_genus_zero(mesh: Mesh, *, what: str, closed: bool = False,
+                     max_boundary_loops: int | None = None) -> None:
+    """Raise :class:`MeshTopologyError` naming the cause unless ``mesh`` is one connected
+    genus-0 surface, every vertex in a face (closed when ``closed``, else with at most
+    ``max_boundary_loops`` boundary loops).
+
+    The genus is counted on the used vertices; when the check fails the message lists the
+    causes found by :func:`diagnose_mesh` (unused or duplicate vertices, components, boundary
+    loops, non-manifold edges, handles).
+
+    Parameters
+    ----------
+    mesh : Mesh
+    what : str
+        The start of the message, e.g. ``"map_to_sphere needs a closed genus-0 mesh"``.
+    closed : bool
+        Require no boundary.
+    max_boundary_loops : int, optional
+        Most boundary loops allowed when not ``closed`` (default: any number).
+    """
+    f = mesh.faces
+    used = _used_mask(mesh)
+    n_used = int(used.sum())
+    edges, counts, _ = _edge_table(f, mesh.n_vertices) if len(f) else (np.zeros((0, 2), int),
+                                                                       np.zeros(0, int), None)
+    bnd = edges[counts == 1]
+    n_loops = 0
+    if len(bnd):
+        n = mesh.n_vertices
+        g = sp.coo_matrix((np.ones(len(bnd)), (bnd[:, 0], bnd[:, 1])), shape=(n, n))
+        _, blab = connected_components(g, directed=False)
+        n_loops = len(np.unique(blab[bnd[:, 0]]))
+    n_comp = len(np.unique(_face_components(f, mesh.n_vertices))) if len(f) else 0
+    chi = n_used - len(edges) + len(f)
+    genus = (2 * n_comp - chi - n_loops) / 2
+    limit = 0 if closed else (np.inf if max_boundary_loops is None else max_boundary_loops)
+    if (n_comp == 1 and genus == 0 and n_used == mesh.n_vertices and n_loops <= limit
+            and not np.any(counts > 2)):
+        return
+    d = diagnose_mesh(mesh)
+    causes = topology_causes(d, max_boundary_loops=limit)
+    if n_comp == 1 and genus != 0 and not any("handle" in c for c in causes):
+        causes.insert(0, f"genus {genus:g} on the used vertices")
+    if n_loops > limit and not any("boundary loop" in c for c in causes):
+        causes.append(_plural(n_loops, "boundary loop"))  # loops made by duplicate vertices
+    if not causes:
+        causes = [f"Euler characteristic {chi} on the used vertices and "
+                  + _plural(n_loops, "boundary loop")]
+    raise MeshTopologyError(f"{what}; mesh {mesh.name!r} has " + "; ".join(causes))
 
 
 # ----------------------------------------------------------------------------------------------

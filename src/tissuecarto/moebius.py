@@ -474,11 +474,12 @@ def wrap_via_cylinder(source: Mesh, target: Mesh, *, signal: str = "area", n_r: 
 # ----------------------------------------------------------------------------------------------
 
 def _topology(mesh: Mesh) -> str:
+    from .hygiene import check_genus_zero
+
+    # genus on the used vertices; a failure names its cause (unused vertices, components, ...)
+    check_genus_zero(mesh, what="Moebius wrapping needs one genus-0 surface with every vertex "
+                                "in a face")
     n_loops = len(igl.boundary_loop_all(mesh.faces)) if len(mesh.boundary_edges()) else 0
-    chi = mesh.n_vertices - len(mesh.edges) + mesh.n_faces
-    genus = (2 - chi - n_loops) // 2
-    if genus != 0:
-        raise ValueError(f"Moebius wrapping needs genus 0, mesh {mesh.name!r} has genus {genus}")
     return {0: "sphere", 1: "disk", 2: "cylinder"}.get(n_loops, "other")
 
 

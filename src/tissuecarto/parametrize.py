@@ -659,11 +659,11 @@ def map_to_sphere(mesh: Mesh, method: str = "conformal", center: bool = True,
     SphereMap
         Faces are positively oriented on the sphere when the mesh is consistently oriented.
     """
+    from .hygiene import check_genus_zero
+
     v, f = mesh.vertices, mesh.faces
-    chi = len(v) - len(mesh.edges) + len(f)
-    if chi != 2 or len(mesh.boundary_edges()):
-        raise ValueError(f"map_to_sphere: mesh {mesh.name!r} is not closed genus 0 "
-                         f"(Euler characteristic {chi})")
+    check_genus_zero(mesh, what="map_to_sphere: the mesh is not closed genus 0 with every "
+                                "vertex in a face", closed=True)
     if method not in ("conformal", "tutte"):
         raise ValueError(f"method must be 'conformal' or 'tutte', got {method!r}")
     weights = "intrinsic" if method == "conformal" else "uniform"

@@ -320,7 +320,7 @@ def uv_islands(mesh: Mesh) -> np.ndarray:
     face_lab = lab[mesh.uv_faces[:, 0]]
     _, first = np.unique(face_lab, return_index=True)
     order = np.argsort(first)
-    relabel = np.empty(len(order), dtype=np.int64)
+    relabel = np.empty(int(lab.max()) + 1, dtype=np.int64)  # labels of unused UV vertices too
     relabel[np.unique(face_lab)[order]] = np.arange(len(order))
     return relabel[face_lab]
 

@@ -1,4 +1,5 @@
-"""``tissuecarto info MESH``: counts, topology and UV-map diagnostics of a mesh file."""
+"""``tissuecarto info MESH``: counts, topology, defects and UV-map diagnostics of a mesh file;
+``--fix OUT`` writes a repaired copy (:func:`tissuecarto.hygiene.clean_mesh`)."""
 
 from __future__ import annotations
 
@@ -9,19 +10,31 @@ import json
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "info",
-        help="print vertices, faces, UV map, seams, genus, boundaries and flips of a mesh",
+        help="print vertices, faces, UV map, seams, genus, boundaries, flips and defects of a "
+             "mesh; --fix writes a repaired copy",
         description="Read a mesh file (OBJ, PLY, STL, OFF, VTK, ...) and print its size, "
                     "topology (connected components, Euler characteristic, genus, boundary "
-                    "loops, manifoldness) and, if it has a UV map, its UV vertices, islands, "
-                    "seam edges and flipped UV triangles.",
+                    "loops, manifoldness), its defects (unused and duplicate vertices, zero-area "
+                    "faces, extra components, non-manifold edges, inconsistent winding, inside "
+                    "out, winding opposite to --reference) and, if it has a UV map, its UV "
+                    "vertices, islands, seam edges and flipped UV triangles.",
     )
     p.add_argument("mesh", metavar="MESH", help="mesh file")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    p.add_argument("--reference", metavar="MESH",
+                   help="a mesh (e.g. the keyframe) whose winding MESH should share")
+    p.add_argument("--fix", metavar="OUT",
+                   help="write a repaired copy (duplicates merged, zero-area faces and extra "
+                        "components dropped, faces oriented outward, unused vertices dropped; "
+                        "UV map kept) to OUT")
     p.set_defaults(func=_run)
 
 
-def mesh_info(mesh) -> dict:
-    """Diagnostics of a mesh as a dict of plain Python values (see ``tissuecarto info``)."""
+def mesh_info(mesh, reference=None) -> dict:
+    """Diagnostics of a mesh as a dict of plain Python values (see ``tissuecarto info``);
+    ``defects`` is :meth:`tissuecarto.hygiene.MeshDefects.as_dict` (``reference``: the mesh
+    whose winding it should share)."""
+    from ..hygiene import diagnose_mesh
     from ..uv import flipped_triangles, uv_islands
 
     loops = mesh.boundary_loops()
@@ -42,6 +55,7 @@ def mesh_info(mesh) -> dict:
                             mesh.vertices.max(axis=0).tolist()] if mesh.n_vertices else None,
         "file_normals": mesh.normals is not None,
         "uv": mesh.uv is not None,
+        "defects": diagnose_mesh(mesh, reference=reference).as_dict(),
     }
     if mesh.uv is not None:
         flipped = flipped_triangles(mesh)
@@ -55,11 +69,42 @@ def mesh_info(mesh) -> dict:
     return info
 
 
+def _fix(mesh, out_path) -> dict:
+    """Write ``clean_mesh(mesh)`` to ``out_path`` (atomic); the repair report."""
+    from ..errors import TissuecartoError
+    from ..hygiene import clean_mesh
+    from ..io import write_mesh
+
+    fixed, report = clean_mesh(mesh)
+    if fixed.n_faces == 0:
+        raise TissuecartoError(f"--fix: nothing left of {mesh.name!r} to write")
+    try:
+        write_mesh(fixed, out_path)
+    except OSError as exc:
+        raise TissuecartoError(f"--fix: cannot write {out_path}: {exc.strerror or exc}") from None
+    return {"path": str(out_path), **{k: v for k, v in report.items() if k != "before"}}
+
+
+def _fix_lines(fix: dict) -> list[str]:
+    done = [(fix["duplicates_merged"], "duplicate vertices merged"),
+            (fix["degenerate_faces_dropped"], "zero-area or repeated faces dropped"),
+            (fix["component_faces_dropped"], "faces of extra components dropped"),
+            (fix["faces_flipped"], "faces flipped"),
+            (fix["unused_vertices_dropped"], "unused vertices dropped")]
+    what = ", ".join(f"{n} {w}" for n, w in done if n) or "nothing to repair"
+    lines = [f"fixed           {fix['path']} ({what})"]
+    lines += [f"  still: {p}" for p in fix["after"]["problems"]]
+    return lines
+
+
 def _run(args: argparse.Namespace) -> int:
     from ..io import read_mesh
 
     mesh = read_mesh(args.mesh)
-    info = mesh_info(mesh)
+    reference = read_mesh(args.reference) if args.reference else None
+    info = mesh_info(mesh, reference)
+    if args.fix:
+        info["fix"] = _fix(mesh, args.fix)
     if args.json:
         print(json.dumps(info))
         return 0
@@ -89,5 +134,10 @@ def _run(args: argparse.Namespace) -> int:
         ]
     else:
         lines.append("UV map          none")
+    problems = info["defects"]["problems"]
+    lines.append(f"defects         {len(problems) or 'none'}")
+    lines += [f"  - {p}" for p in problems]
+    if "fix" in info:
+        lines += _fix_lines(info["fix"])
     print("\n".join(lines))
     return 0
