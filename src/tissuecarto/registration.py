@@ -53,6 +53,11 @@ class RegistrationWarning(UserWarning):
 
 
 _SIZE_MISMATCH = 2.0  # rms-radius ratio beyond which scale=False warns
+#: Principal moments within this fraction of each other make the inertia axes unreliable.
+NEAR_TIE = 0.2
+#: Two different alignments whose residuals are within this fraction are ambiguous.
+AMBIGUOUS = 0.01
+_QUICK_POINTS, _QUICK_ROUNDS = 128, 6  # the batched ICP rounds that rank the starts
 
 
 # ---------------------------------------------------------------------------------- helpers
@@ -103,6 +108,11 @@ def _affine(linear: np.ndarray, translation: np.ndarray) -> np.ndarray:
 
 def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     return p @ T[:3, :3].T + T[:3, 3]
+
+
+def _apply_batched(Ts: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(k, n, 3) the points ``p`` (n, 3) moved by each of the transforms ``Ts`` (k, 4, 4)."""
+    return np.matmul(p, Ts[:, :3, :3].transpose(0, 2, 1)) + Ts[:, None, :3, 3]
 
 
 def _proper(V: np.ndarray) -> np.ndarray:
@@ -224,11 +234,83 @@ def inertia_frame(points: np.ndarray, weights: np.ndarray | None = None):
     return c, np.maximum(lam, 0.0), _proper(V)
 
 
+class _Scorer:
+    """Symmetric mean closest-point distance (in target units) of candidate transforms, on
+    fixed random samples of both point sets, batched over candidates.
+
+    Distances are capped at a tenth of each set's rms radius: wrong candidates put points far
+    from the other surface, where a KD-tree query is slow, and the cap makes the score robust
+    to outliers.
+    """
+
+    def __init__(self, src, tgt, lam_s, lam_t, to_t: float, n_samples: int, seed: int,
+                 trees=None):
+        rng = np.random.default_rng(seed)
+        self.src = src[rng.choice(len(src), size=min(n_samples, len(src)), replace=False)]
+        self.tgt = tgt[rng.choice(len(tgt), size=min(n_samples, len(tgt)), replace=False)]
+        self.tree_s, self.tree_t = trees if trees is not None else (cKDTree(src), cKDTree(tgt))
+        self.cap_t = 0.1 * float(np.sqrt(lam_t.sum()))
+        self.cap_s = 0.1 * float(np.sqrt(lam_s.sum()))
+        self.to_t = to_t
+
+    def __call__(self, transforms: np.ndarray, ns: int | None = None, eps: float = 0.0
+                 ) -> np.ndarray:
+        Ts = np.asarray(transforms).reshape(-1, 4, 4)
+        a, b = self.src[:ns], self.tgt[:ns]
+        inv = np.linalg.inv(Ts)
+        fw = _apply_batched(Ts, a)
+        bw = _apply_batched(inv, b)
+        d1, _ = self.tree_t.query(fw.reshape(-1, 3), eps=eps, distance_upper_bound=self.cap_t)
+        d2, _ = self.tree_s.query(bw.reshape(-1, 3), eps=eps, distance_upper_bound=self.cap_s)
+        d1 = np.minimum(d1, self.cap_t).reshape(len(Ts), -1).mean(axis=1)
+        d2 = np.minimum(d2, self.cap_s).reshape(len(Ts), -1).mean(axis=1)
+        return d1 + d2 * self.to_t
+
+
 def _sym_sqrt(V: np.ndarray, lam: np.ndarray, power: float) -> np.ndarray:
     return (V * lam ** power) @ V.T
 
 
 # ---------------------------------------------------------------------------------- inertia
+def _near_ties(lam_s, lam_t, near_tol: float) -> str | None:
+    """Which principal moments are within ``near_tol`` of each other (relative to the larger
+    of a pair) in either set: None, 'axial' (one pair: a nearly axisymmetric body) or
+    'spherical' (all three)."""
+    rel = np.minimum(np.diff(lam_s) / np.maximum(lam_s[1:], 1e-300),
+                     np.diff(lam_t) / np.maximum(lam_t[1:], 1e-300))
+    near = rel < near_tol
+    if near.all():
+        return "spherical"
+    return "axial" if near.any() else None
+
+
+def _near_tie_starts(cands, lam_s, Vs, lam_t, Vt, near: str | None, n_spins: int,
+                     n_grid: int) -> np.ndarray:
+    """Extra starting rotations where the inertia axes are nearly undetermined: spins about the
+    distinct axis (both of its directions) for a nearly axisymmetric body, a grid of SO(3) for
+    a nearly spherical one. Where moments are close, the axes of a remeshed or slightly changed
+    copy can turn freely in their plane, and ICP from the inertia frame alone may settle in a
+    rolled local minimum."""
+    if near == "spherical":
+        # every proper permutation of the principal frames (exact for an exact copy, however
+        # close the moments), and the grid (for a copy whose axes turned)
+        frames = Vt @ _SIGNED_PERMUTATIONS @ Vs.T
+        grid = [] if len(cands) > n_grid else [_rotation_grid(n_grid)]
+        return np.concatenate([cands, frames, *grid])
+    if near == "axial":
+        rel = np.minimum(np.diff(lam_s) / lam_s[1:], np.diff(lam_t) / lam_t[1:])
+        k = 0 if rel[1] < rel[0] else 2  # the axis whose moment stands apart
+        spins = _axis_angle(Vt[:, k], np.arange(n_spins) * 2 * np.pi / n_spins)
+        extra = []
+        for sgn in (1.0, -1.0):  # the source's distinct axis onto +/- the target's
+            d = np.ones(3)
+            d[k] = sgn
+            d[(k + 1) % 3] = sgn
+            extra.append(spins @ (Vt @ np.diag(d) @ Vs.T))
+        return np.concatenate([cands, *extra])
+    return cands
+
+
 def _inertia_candidates(lam_s, Vs, lam_t, Vt, degenerate_tol: float, order_tol: float,
                         choose: str, n_grid: int):
     """Proper world rotations R that map the source principal frame onto the target's."""
@@ -268,7 +350,8 @@ def align_by_inertia(source_pts: np.ndarray, target_pts: np.ndarray, scale: bool
                      source_weights: np.ndarray | None = None,
                      target_weights: np.ndarray | None = None, n_samples: int = 1000,
                      seed: int = 0, degenerate_tol: float = 1e-2, order_tol: float = 0.1,
-                     n_grid: int = 240, return_info: bool = False, _trees=None,
+                     n_grid: int = 240, return_info: bool = False, near_tol: float = NEAR_TIE,
+                     n_spins: int = 16, _trees=None,
                      ) -> np.ndarray | tuple[np.ndarray, dict]:
     """Align centroids and principal axes of inertia of two point sets.
 
@@ -302,9 +385,19 @@ def align_by_inertia(source_pts: np.ndarray, target_pts: np.ndarray, scale: bool
         the signed permutations exchanging such axes are tested too (up to 24 instead of the 4
         sign flips).
     n_grid : int
-        Number of rotations tested for fully degenerate moments.
+        Number of rotations tested for fully degenerate or (with ``choose='best'``) nearly
+        equal moments.
     return_info : bool
-        Also return a dict (``kind`` of degeneracy, number of candidates, scores).
+        Also return a dict (``kind`` of degeneracy, ``near_ties``, number of candidates,
+        ``candidates`` (k, 4, 4) with their ``scores``).
+    near_tol : float
+        With ``choose='best'``: principal moments within this fraction of each other (relative
+        to the larger) make the axes unreliable for a copy that is remeshed or slightly changed,
+        so more candidates are tested: ``n_spins`` spins about the distinct axis (in both of its
+        directions) for a nearly axisymmetric body, ``n_grid`` rotations of SO(3) for a nearly
+        spherical one. :func:`register` runs ICP from the best of them.
+    n_spins : int
+        Spins about the distinct axis of a nearly axisymmetric body, per direction.
 
     Returns
     -------
@@ -340,6 +433,9 @@ def align_by_inertia(source_pts: np.ndarray, target_pts: np.ndarray, scale: bool
             stacklevel=2)
     cands, kind = _inertia_candidates(lam_s, Vs, lam_t, Vt, degenerate_tol, order_tol, choose,
                                       n_grid)
+    near = _near_ties(lam_s, lam_t, near_tol)
+    if choose == "best":
+        cands = _near_tie_starts(cands, lam_s, Vs, lam_t, Vt, near, n_spins, n_grid)
     if shear:
         pre = _sym_sqrt(Vs, lam_s, -0.5)
         post = _sym_sqrt(Vt, lam_t, 0.5)
@@ -355,34 +451,19 @@ def align_by_inertia(source_pts: np.ndarray, target_pts: np.ndarray, scale: bool
     elif choose == "minimal":
         best = int(np.argmin([rotation_angle(R) for R in cands]))
     else:
-        rng = np.random.default_rng(seed)
-        s_idx = rng.choice(len(src), size=min(n_samples, len(src)), replace=False)
-        t_idx = rng.choice(len(tgt), size=min(n_samples, len(tgt)), replace=False)
-        if _trees is not None:
-            tree_s, tree_t = _trees
-        else:
-            tree_s, tree_t = cKDTree(src), cKDTree(tgt)
-        # Distances are capped: wrong candidates put points far from the other surface, where
-        # a KD-tree query is slow, and the cap makes the score robust to outliers. A coarse
-        # round (few points, approximate queries) ranks all candidates, a fine one the best few.
-        cap_t = 0.1 * float(np.sqrt(lam_t.sum()))
-        cap_s = 0.1 * float(np.sqrt(lam_s.sum()))
-        to_t = ratio if (scale or shear) else 1.0  # source units -> target units
-
-        def score(T, ns, eps):
-            d1, _ = tree_t.query(_apply(T, src[s_idx[:ns]]), eps=eps, distance_upper_bound=cap_t)
-            d2, _ = tree_s.query(_apply(np.linalg.inv(T), tgt[t_idx[:ns]]), eps=eps,
-                                 distance_upper_bound=cap_s)
-            return np.minimum(d1, cap_t).mean() + np.minimum(d2, cap_s).mean() * to_t
-
-        coarse = np.array([score(T, 128, 1.0) for T in transforms])  # a few dozen candidates
+        scorer = _Scorer(src, tgt, lam_s, lam_t, ratio if (scale or shear) else 1.0,
+                         n_samples, seed, _trees)
+        # A coarse round (few points, approximate queries) ranks all candidates, a fine one the
+        # best few.
+        coarse = scorer(transforms, 128 if len(transforms) <= 32 else 64, 1.0)
         finalists = np.argsort(coarse, kind="stable")[:2]
-        fine = np.array([score(transforms[i], n_samples, 0.0) for i in finalists])
+        fine = scorer(transforms[finalists], n_samples, 0.0)
         best = int(finalists[int(np.argmin(fine))])
         scores = {"coarse": coarse, "finalists": finalists, "fine": fine}
     T = transforms[best]
     if return_info:
-        return T, {"kind": kind, "n_candidates": len(transforms),
+        return T, {"kind": kind, "near_ties": near, "n_candidates": len(transforms),
+                   "candidates": transforms,
                    "eigenvalues_source": lam_s, "eigenvalues_target": lam_t,
                    "scores": scores, "chosen": best,
                    "rotation_angle_deg": float(np.degrees(rotation_angle(T)))}
@@ -667,6 +748,55 @@ def icp(source_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarray | No
                "seconds": time.perf_counter() - t0}
 
 
+# ---------------------------------------------------------------------------------- multi-start
+def _batched_umeyama(X: np.ndarray, Y: np.ndarray, scale: bool) -> np.ndarray:
+    """(k, 4, 4) least-squares similarities (rigid without ``scale``) taking the points ``X``
+    (n, 3) onto each of ``Y`` (k, n, 3)."""
+    mx = X.mean(axis=0)
+    my = Y.mean(axis=1)
+    Xc = X - mx
+    cov = np.matmul((Y - my[:, None]).transpose(0, 2, 1), Xc) / len(X)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.ones((len(Y), 3))
+    S[np.linalg.det(U) * np.linalg.det(Vt) < 0, 2] = -1.0
+    R = (U * S[:, None, :]) @ Vt
+    sc = (D * S).sum(axis=1) / float(np.einsum("ij,ij->", Xc, Xc) / len(X)) if scale else \
+        np.ones(len(Y))
+    out = np.tile(np.eye(4), (len(Y), 1, 1))
+    out[:, :3, :3] = sc[:, None, None] * R
+    out[:, :3, 3] = my - sc[:, None] * np.einsum("kij,j->ki", R, mx)
+    return out
+
+
+def _quick_icp(sample: np.ndarray, tgt: np.ndarray, tree: cKDTree, starts: np.ndarray,
+               scale: bool, iterations: int) -> np.ndarray:
+    """A few point-to-point ICP rounds from each of ``starts`` (k, 4, 4) at once (one KD-tree
+    query per round for all starts): enough to tell the basins apart."""
+    T = np.asarray(starts, dtype=np.float64)
+    for _ in range(iterations):
+        moved = _apply_batched(T, sample)
+        _, idx = tree.query(moved.reshape(-1, 3))
+        T = _batched_umeyama(sample, tgt[idx].reshape(moved.shape), scale)
+    return T
+
+
+def _apart(Ta: np.ndarray, Tb: np.ndarray, corners: np.ndarray) -> float:
+    """Largest displacement (µm) of the corners between two transforms."""
+    return float(np.linalg.norm(_apply(Ta, corners) - _apply(Tb, corners), axis=1).max())
+
+
+def _distinct(transforms, order, corners, min_apart: float, limit: int) -> list[int]:
+    """Indices (in ``order``) of up to ``limit`` transforms at least ``min_apart`` from every
+    one kept before them."""
+    kept: list[int] = []
+    for i in order:
+        if all(_apart(transforms[i], transforms[j], corners) > min_apart for j in kept):
+            kept.append(int(i))
+            if len(kept) == limit:
+                break
+    return kept
+
+
 # ---------------------------------------------------------------------------------- meshes
 def _vertex_areas_normals(mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
     """(n,) barycentric vertex areas in µm² and (n, 3) area-weighted unit vertex normals."""
@@ -687,8 +817,18 @@ def register(source_mesh: Mesh, target_mesh: Mesh, scale: bool = True, shear: bo
              prealign: bool = True, point_to_plane: bool = True, max_iterations: int = 100,
              tolerance: float = 1e-6, n_samples: int | None = 5000, trim: float | None = None,
              seed: int = 0, residual: Literal["vertex", "surface"] | None = "vertex",
+             n_starts: int = 16, n_refine: int = 3, ambiguous_tol: float = AMBIGUOUS,
              ) -> tuple[np.ndarray, dict]:
     """Register one surface onto another: inertia alignment, then ICP.
+
+    With ``choose='best'`` and the inertia alignment, ICP runs from several starts: the
+    ``n_starts`` best-scoring inertia candidates (which include spins about the distinct axis
+    of a nearly axisymmetric body and a grid of rotations for a nearly spherical one, see
+    :func:`align_by_inertia`) get a few batched point-to-point rounds each, the ``n_refine``
+    best distinct ones a full ICP, and the lowest symmetric residual wins. When two different
+    alignments end within ``ambiguous_tol`` (1 %) of each other's residual, the shape does not
+    tell them apart: a :class:`RegistrationWarning` says so and the report's ``candidates``
+    lists them.
 
     Parameters
     ----------
@@ -712,6 +852,12 @@ def register(source_mesh: Mesh, target_mesh: Mesh, scale: bool = True, shear: bo
     residual : {'vertex', 'surface', None}
         How the final residual is measured: mean distance of the transformed source vertices to
         the nearest target vertex (KD-tree, cheap) or to the target surface (AABB tree).
+    n_starts : int
+        Inertia candidates given quick ICP rounds (``choose='best'`` only).
+    n_refine : int
+        Distinct quick results given a full ICP.
+    ambiguous_tol : float
+        Relative residual difference below which two distinct alignments are ambiguous.
 
     Returns
     -------
@@ -721,7 +867,10 @@ def register(source_mesh: Mesh, target_mesh: Mesh, scale: bool = True, shear: bo
         ``inertia`` (info from :func:`align_by_inertia` or None), ``icp`` (its report),
         ``residual_mean`` / ``residual_max`` in µm (as chosen by ``residual``), ``scale``
         (cube root of the determinant of the linear part), ``rotation_angle_deg``,
-        ``seconds``.
+        ``seconds``; with several starts also ``starts`` (number of ICP starts),
+        ``candidates`` (list of ``{"transform": (4, 4), "residual": µm, "rotation_deg":
+        angle from the chosen transform}`` of the fully refined, distinct alignments, best
+        first; ``residual`` is the symmetric mean closest-point distance) and ``ambiguous``.
     """
     t0 = time.perf_counter()
     for what, m in (("source_mesh", source_mesh), ("target_mesh", target_mesh)):
@@ -734,19 +883,32 @@ def register(source_mesh: Mesh, target_mesh: Mesh, scale: bool = True, shear: bo
     ws = wt = normals = None
     if target_mesh.n_faces and (point_to_plane or (prealign and initial is None)):
         wt, normals = _vertex_areas_normals(target_mesh)
+    multi = None
     if initial is not None:
         T = _matrix(initial)
     elif prealign:
         ws = _vertex_areas_normals(source_mesh)[0] if source_mesh.n_faces else None
+        trees = (cKDTree(vs), tree_t)
         T, info = align_by_inertia(vs, vt, scale=scale, shear=shear, choose=choose,
                                    source_weights=ws, target_weights=wt, seed=seed,
-                                   return_info=True, _trees=(cKDTree(vs), tree_t))
+                                   return_info=True, _trees=trees)
+        if choose == "best" and not shear and info["n_candidates"] > 1:
+            multi = _multi_start_icp(
+                vs, vt, info, trees, scale=scale, n_starts=n_starts, n_refine=n_refine,
+                ambiguous_tol=ambiguous_tol, seed=seed,
+                icp_options={"scale": scale, "max_iterations": max_iterations,
+                             "tolerance": tolerance, "n_samples": n_samples,
+                             "point_to_plane": point_to_plane, "trim": trim, "seed": seed,
+                             "target_normals": normals, "target_tree": tree_t})
     else:
         T = np.eye(4)
-    T, rep = icp(vs, vt, initial=T, scale=scale, shear=shear, max_iterations=max_iterations,
-                 tolerance=tolerance, n_samples=n_samples, point_to_plane=point_to_plane,
-                 trim=trim, seed=seed, target_normals=normals, target_tree=tree_t)
-    out = {"inertia": info, "icp": rep, "transform": T,
+    if multi is not None:
+        T, rep = multi.pop("transform"), multi.pop("icp")
+    else:
+        T, rep = icp(vs, vt, initial=T, scale=scale, shear=shear, max_iterations=max_iterations,
+                     tolerance=tolerance, n_samples=n_samples, point_to_plane=point_to_plane,
+                     trim=trim, seed=seed, target_normals=normals, target_tree=tree_t)
+    out = {"inertia": info, "icp": rep, "transform": T, **(multi or {}),
            "scale": float(np.cbrt(np.linalg.det(T[:3, :3]))),
            "rotation_angle_deg": float(np.degrees(rotation_angle(T)))}
     if residual is not None:
@@ -764,6 +926,54 @@ def register(source_mesh: Mesh, target_mesh: Mesh, scale: bool = True, shear: bo
                    residual_max=float(d.max()))
     out["seconds"] = time.perf_counter() - t0
     return T, out
+
+
+def _multi_start_icp(vs, vt, info, trees, *, scale: bool, n_starts: int, n_refine: int,
+                     ambiguous_tol: float, seed: int, icp_options: dict) -> dict:
+    """ICP from several inertia candidates; the lowest symmetric residual wins (see
+    :func:`register`)."""
+    cands = info["candidates"]
+    coarse = info["scores"]["coarse"]
+    lam_s, lam_t = info["eigenvalues_source"], info["eigenvalues_target"]
+    to_t = float(np.sqrt(lam_t.sum() / lam_s.sum())) if scale else 1.0
+    scorer = _Scorer(vs, vt, lam_s, lam_t, to_t, 1000, seed, trees)
+    corners = np.array(np.meshgrid(*zip(vs.min(0), vs.max(0)))).reshape(3, -1).T
+    extent = float(np.linalg.norm(vt.max(0) - vt.min(0)))
+    order = np.argsort(coarse, kind="stable")[:max(1, n_starts)]
+    rng = np.random.default_rng(seed)
+    sample = vs[rng.choice(len(vs), size=min(_QUICK_POINTS, len(vs)), replace=False)]
+    quick = _quick_icp(sample, vt, trees[1], cands[order], scale, _QUICK_ROUNDS)
+    qscore = scorer(quick, 2 * _QUICK_POINTS)
+    qorder = np.argsort(qscore, kind="stable")
+    picks = _distinct(quick, qorder, corners, 0.01 * extent, max(1, n_refine))
+    # a full ICP for the best, and for others that might rival it
+    picks = [i for i in picks if qscore[i] <= 2.0 * qscore[picks[0]] + 1e-9 * extent]
+    results = []
+    for i in picks:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            T, rep = icp(vs, vt, initial=quick[i], **icp_options)
+        results.append((T, rep, caught))
+    final = scorer(np.array([r[0] for r in results]))
+    forder = np.argsort(final, kind="stable")
+    keep = _distinct([r[0] for r in results], forder, corners, 0.01 * extent, len(results))
+    best = keep[0]
+    T, rep, caught = results[best]
+    for w in caught:  # only the chosen run's warnings concern the caller
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    candidates = [{"transform": results[i][0], "residual": float(final[i]),
+                   "rotation_deg": float(np.degrees(rotation_angle(
+                       results[i][0][:3, :3] @ np.linalg.inv(T[:3, :3]))))} for i in keep]
+    floor = 1e-9 * extent
+    ambiguous = len(keep) > 1 and final[keep[1]] <= (1 + ambiguous_tol) * final[best] + floor
+    if ambiguous:
+        warnings.warn(
+            f"the shape is ambiguous: two alignments {candidates[1]['rotation_deg']:.1f} deg "
+            f"apart fit within {100 * ambiguous_tol:g} % (residuals {final[best]:.3g} and "
+            f"{final[keep[1]]:.3g} um); the report's 'candidates' lists them",
+            RegistrationWarning, stacklevel=3)
+    return {"transform": T, "icp": rep, "starts": len(order), "refined": len(results),
+            "candidates": candidates, "ambiguous": bool(ambiguous)}
 
 
 def rigid_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, scale: bool = False,
