@@ -232,7 +232,9 @@ def wrap_via_sphere(source: Mesh, target: Mesh, *, signal: str = "area", l_max: 
                     allow_reflection: bool = False, equalize: bool = True,
                     equalize_options: dict | None = None, fit: bool = False,
                     fit_options: dict | None = None, source_map: SphereMap | None = None,
-                    target_map: SphereMap | None = None, measure: bool = True
+                    target_map: SphereMap | None = None, measure: bool = True,
+                    prefer: np.ndarray | None = None,
+                    prefer_positions: np.ndarray | None = None, prefer_tol: float = 0.05
                     ) -> tuple[Mesh, dict]:
     """Wrap a closed genus-0 source mesh onto a closed genus-0 target through the sphere.
 
@@ -267,6 +269,23 @@ def wrap_via_sphere(source: Mesh, target: Mesh, *, signal: str = "area", l_max: 
         Precomputed spherical maps (e.g. the keyframe's, reused for every frame).
     measure : bool
         Add fidelity (both ways, µm) and flipped-face counts to the report.
+    prefer : (3, 3) float64, optional
+        A rotation of the sphere to stay consistent with, e.g. the ``rotation`` of the
+        neighbouring frame's report: when the alignment has several peaks within 1 % (a
+        symmetric body), the one nearest ``prefer`` is used (see
+        :func:`tissuecarto.rotation.align_sphere`). Sphere maps of different meshes are only
+        defined up to a rotation, which can jump between frames; ``prefer_positions`` does not
+        depend on them.
+    prefer_positions : (n, 3) float64, optional
+        Positions (µm) of the source's vertices to stay consistent with, e.g. the neighbouring
+        frame's wrapped vertices: of the distinct peaks within ``prefer_tol`` of the best, the
+        one whose wrapped vertices lie nearest these (mean distance) is used, and an ambiguous
+        alignment gives no warning (the choice is in the report: ``preferred``,
+        ``prefer_distances``).
+    prefer_tol : float
+        Relative overlap below the best within which ``prefer_positions`` may choose a peak
+        (wider than the 1 % of ambiguity: a neighbour's positions are strong evidence, and a
+        growing deformation can lower the true peak a little below a symmetric one).
 
     Returns
     -------
@@ -274,8 +293,10 @@ def wrap_via_sphere(source: Mesh, target: Mesh, *, signal: str = "area", l_max: 
         The source's connectivity and UV map with vertices on the target surface.
     report : dict
         ``overlap`` (aligned-signal correlation in [0, 1]), ``rotation`` (3x3 list),
-        ``sphere_flipped`` (source, target), timings in seconds, and with ``measure``
-        ``fidelity`` and ``flipped_faces``.
+        ``rotation_candidates`` (the distinct peaks, best first: ``rotation`` and
+        ``overlap``), ``overlap_second``, ``ambiguous``, ``preferred`` (``prefer`` chose a
+        peak other than the highest), ``sphere_flipped`` (source, target), timings in seconds,
+        and with ``measure`` ``fidelity`` and ``flipped_faces``.
     """
     t0 = time.perf_counter()
     sm = source_map or map_to_sphere(source)
@@ -285,20 +306,68 @@ def wrap_via_sphere(source: Mesh, target: Mesh, *, signal: str = "area", l_max: 
     ft = alignment_signal(target, tm.points, signal)
     ws = _vertex_areas(sm.points, source.faces)
     wt = _vertex_areas(tm.points, target.faces)
-    rot = align_sphere(sm.points, fs, ws, tm.points, ft, wt, l_max=l_max,
-                       allow_reflection=allow_reflection)
+    if prefer_positions is not None:
+        prefer_positions = np.asarray(prefer_positions, dtype=np.float64)
+        if prefer_positions.shape != source.vertices.shape:
+            raise ValueError(f"prefer_positions must have the source's shape "
+                             f"{source.vertices.shape}, got {prefer_positions.shape}")
+    with warnings.catch_warnings():
+        if prefer_positions is not None:  # the ambiguity is resolved below
+            from .rotation import AmbiguousRotationWarning
+
+            warnings.simplefilter("ignore", AmbiguousRotationWarning)
+        rot = align_sphere(sm.points, fs, ws, tm.points, ft, wt, l_max=l_max,
+                           allow_reflection=allow_reflection, prefer=prefer)
     t_align = time.perf_counter() - t0 - t_map
     moved = sm.points @ rot.matrix.T
     positions = _lookup_3d(tm.points, target.faces, moved, target.vertices)
+    prefer_distances = None
+    if prefer_positions is not None and len(rot.candidates) > 1:
+        rot, positions, prefer_distances = _prefer_by_positions(
+            rot, sm.points, tm.points, target, positions, prefer_positions, prefer_tol)
     positions, locator = _maybe_equalize(source, target, positions, equalize, equalize_options)
     report = {"domain": "sphere", "equalized": bool(equalize), "overlap": rot.overlap,
               "reflected": rot.reflected,
-              "rotation": rot.matrix.tolist(),
+              "rotation": rot.matrix.tolist(), **_peaks_report(rot),
+              "prefer_distances": prefer_distances,
               "sphere_flipped": [sm.n_flipped, tm.n_flipped],
               "sphere_coverage": [sm.coverage, tm.coverage],
               "seconds_maps": t_map, "seconds_alignment": t_align}
     return _finish(source, target, positions, report, fit, fit_options, t0, locator=locator,
                    measure=measure)
+
+
+def _prefer_by_positions(rot, source_points, target_points, target: Mesh, positions,
+                         prefer_positions, tol: float):
+    """Of the peaks within ``tol`` of the best (relative overlap), the one whose wrapped
+    vertices lie nearest ``prefer_positions``: (RotationFit, positions, mean distances in µm
+    per peak considered)."""
+    from dataclasses import replace
+
+    best = rot.candidates[0][1]
+    close = [i for i, c in enumerate(rot.candidates) if c[1] >= best - tol * best]
+    options, dists = [], []
+    for i in close:
+        m = np.asarray(rot.candidates[i][0])
+        if np.allclose(m, rot.matrix):
+            pos = positions
+        else:
+            pos = _lookup_3d(target_points, target.faces, source_points @ m.T, target.vertices)
+        options.append((i, m, pos))
+        dists.append(float(np.linalg.norm(pos - prefer_positions, axis=1).mean()))
+    k = int(np.argmin(dists))
+    i, m, pos = options[k]
+    chosen = replace(rot, matrix=m, overlap=float(rot.candidates[i][1]),
+                     reflected=bool(np.linalg.det(m) < 0), preferred=i != 0)
+    return chosen, pos, dists
+
+
+def _peaks_report(rot) -> dict:
+    """The alignment's distinct peaks for a report (rotations as lists, angles in radians)."""
+    cands = [{"rotation": np.asarray(m).tolist(), "overlap": float(o), "angle": float(a)}
+             for m, o, a in rot.candidates]
+    return {"rotation_candidates": cands, "overlap_second": rot.second_overlap,
+            "ambiguous": bool(rot.ambiguous), "preferred": bool(rot.preferred)}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -327,8 +396,8 @@ def wrap_via_disk(source: Mesh, target: Mesh, *, method: str = "harmonic", cente
                   allow_reflection: bool = False, equalize: bool = True,
                   equalize_options: dict | None = None, fit: bool = False,
                   fit_options: dict | None = None, source_map: DiskMap | None = None,
-                  target_map: DiskMap | None = None, measure: bool = True
-                  ) -> tuple[Mesh, dict]:
+                  target_map: DiskMap | None = None, measure: bool = True,
+                  prefer: float | None = None) -> tuple[Mesh, dict]:
     """Wrap a disk-topology source mesh onto a disk-topology target through the unit disk.
 
     Both meshes are mapped into the unit disk (:func:`tissuecarto.parametrize.map_to_disk`,
@@ -350,12 +419,16 @@ def wrap_via_disk(source: Mesh, target: Mesh, *, method: str = "harmonic", cente
     allow_reflection, equalize, equalize_options, fit, fit_options, source_map, target_map,
     measure
         As in :func:`wrap_via_sphere`.
+    prefer : float, optional
+        An angle (radians; e.g. the neighbouring frame's report ``angle``) to stay consistent
+        with when the alignment has several peaks within 1 %.
 
     Returns
     -------
     wrapped : Mesh
     report : dict
-        ``overlap``, ``angle`` (radians), timings, fidelity.
+        ``overlap``, ``angle`` (radians), the peaks as in :func:`wrap_via_sphere`
+        (``rotation_candidates`` with their ``angle``), timings, fidelity.
     """
     t0 = time.perf_counter()
     sm = source_map or map_to_disk(source, method=method, center=center)
@@ -364,13 +437,14 @@ def wrap_via_disk(source: Mesh, target: Mesh, *, method: str = "harmonic", cente
     ft = _smooth_signal(target, alignment_signal(target, tm.uv, signal))
     r, ps = _polar_samples(sm.uv, source.faces, fs, n_r, n_theta)
     _, pt = _polar_samples(tm.uv, target.faces, ft, n_r, n_theta)
-    rot = align_circular(ps, pt, radial_weights=r, allow_reflection=allow_reflection)
+    rot = align_circular(ps, pt, radial_weights=r, allow_reflection=allow_reflection,
+                         prefer=prefer)
     moved = sm.uv @ rot.matrix.T
     positions = _lookup_3d(tm.uv, target.faces, moved, target.vertices)
     positions, locator = _maybe_equalize(source, target, positions, equalize, equalize_options)
     report = {"domain": "disk", "overlap": rot.overlap, "angle": rot.angle,
               "reflected": rot.reflected, "disk_flipped": [sm.n_flipped, tm.n_flipped],
-              "equalized": bool(equalize)}
+              "equalized": bool(equalize), **_peaks_report(rot)}
     return _finish(source, target, positions, report, fit, fit_options, t0, locator=locator,
                    measure=measure)
 
@@ -413,8 +487,8 @@ def wrap_via_cylinder(source: Mesh, target: Mesh, *, signal: str = "area", n_r: 
                       allow_reflection: bool = False, equalize: bool = True,
                       equalize_options: dict | None = None, fit: bool = False,
                       fit_options: dict | None = None, source_map: AnnulusMap | None = None,
-                      target_map: AnnulusMap | None = None, measure: bool = True
-                      ) -> tuple[Mesh, dict]:
+                      target_map: AnnulusMap | None = None, measure: bool = True,
+                      prefer: float | None = None) -> tuple[Mesh, dict]:
     """Wrap a cylinder-topology source mesh onto a cylinder-topology target through the
     periodic strip of their annulus maps (:func:`tissuecarto.parametrize.map_to_annulus`).
 
@@ -428,7 +502,7 @@ def wrap_via_cylinder(source: Mesh, target: Mesh, *, signal: str = "area", n_r: 
     source, target : Mesh
         Meshes with two boundary loops each (µm).
     signal, n_r, n_theta, allow_reflection, equalize, equalize_options, fit, fit_options,
-    measure
+    measure, prefer
         As in :func:`wrap_via_disk`; ``n_r`` samples ``s``.
     swap_ends : bool
         Try both pairings of the boundary loops (default; else the shorter loops correspond).
@@ -453,7 +527,7 @@ def wrap_via_cylinder(source: Mesh, target: Mesh, *, signal: str = "area", n_r: 
     best = None
     for cand in cands:
         pt = _strip_lookup(cand, grid, ft).reshape(n_r, n_theta)
-        r = align_circular(ps, pt, allow_reflection=allow_reflection)
+        r = align_circular(ps, pt, allow_reflection=allow_reflection, prefer=prefer)
         if best is None or r.overlap > best[1].overlap:
             best = (cand, r)
     tm, rot = best
@@ -464,7 +538,8 @@ def wrap_via_cylinder(source: Mesh, target: Mesh, *, signal: str = "area", n_r: 
     positions, locator = _maybe_equalize(source, target, positions, equalize, equalize_options)
     report = {"domain": "annulus", "overlap": rot.overlap, "angle": rot.angle,
               "reflected": rot.reflected, "inner_radius": [sm.inner_radius, tm.inner_radius],
-              "annulus_flipped": [sm.n_flipped, tm.n_flipped], "equalized": bool(equalize)}
+              "annulus_flipped": [sm.n_flipped, tm.n_flipped], "equalized": bool(equalize),
+              **_peaks_report(rot)}
     return _finish(source, target, positions, report, fit, fit_options, t0, locator=locator,
                    measure=measure)
 

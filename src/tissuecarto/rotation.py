@@ -22,7 +22,21 @@ from functools import cache
 
 import numpy as np
 
+from .registration import RegistrationWarning
+
+#: Two distinct correlation peaks within this fraction of each other make an alignment ambiguous.
+AMBIGUOUS_PEAKS = 0.01
+
+
+class AmbiguousRotationWarning(RegistrationWarning):
+    """The rotational alignment has two (or more) distinct peaks within ``AMBIGUOUS_PEAKS``: the
+    signal is (nearly) symmetric and the result may be any of them (see
+    ``RotationFit.candidates``; ``prefer=`` picks the one consistent with a neighbour)."""
+
+
 __all__ = [
+    "AMBIGUOUS_PEAKS",
+    "AmbiguousRotationWarning",
     "RotationFit",
     "align_circular",
     "align_sphere",
@@ -263,12 +277,70 @@ class RotationFit:
     reflected : bool
     angle : float
         The rotation angle in radians (SO(2) only; 0 for the sphere).
+    candidates : tuple of (matrix, overlap, angle)
+        The distinct correlation peaks found, highest first (the top one is the best peak, the
+        next the second-best); ``angle`` is 0 on the sphere.
+    ambiguous : bool
+        The second-best peak is within ``AMBIGUOUS_PEAKS`` (1 %) of the best.
+    preferred : bool
+        ``prefer`` chose a peak other than the highest (among those within 1 % of it).
     """
 
     matrix: np.ndarray
     overlap: float
     reflected: bool
     angle: float = 0.0
+    candidates: tuple = ()
+    ambiguous: bool = False
+    preferred: bool = False
+
+    @property
+    def second_overlap(self) -> float | None:
+        """Overlap of the second-best distinct peak (None if only one was found)."""
+        return float(self.candidates[1][1]) if len(self.candidates) > 1 else None
+
+
+def _orthogonal_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle (radians) of ``a b^T`` for orthogonal maps of the same handedness; above pi (so
+    farther than any rotation) for maps of opposite handedness."""
+    m = np.asarray(a) @ np.asarray(b).T
+    if np.linalg.det(m) < 0:
+        return 4.0
+    if m.shape == (2, 2):
+        return float(abs(np.arctan2(m[1, 0], m[0, 0])))
+    return float(np.arccos(np.clip((np.trace(m) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def _choose_peak(peaks: list, prefer, ambiguous_tol: float, what: str):
+    """From distinct peaks ``[(value, matrix, reflected, angle)]`` sorted best first: the index
+    chosen (the best, or with ``prefer`` the one nearest it among those within
+    ``ambiguous_tol``), and whether the alignment is ambiguous. Warns without ``prefer``."""
+    best = peaks[0][0]
+    close = [i for i, p in enumerate(peaks) if p[0] >= best - ambiguous_tol * abs(best)]
+    ambiguous = len(close) > 1
+    chosen = 0
+    if prefer is not None:
+        pm = np.asarray(prefer, dtype=np.float64)
+        if pm.ndim == 0:  # an angle (SO(2))
+            c, s_ = np.cos(float(pm)), np.sin(float(pm))
+            pm = np.array([[c, -s_], [s_, c]])
+        if pm.shape != peaks[0][1].shape:
+            raise ValueError(f"prefer must be a {peaks[0][1].shape} matrix"
+                             + (" or an angle" if peaks[0][1].shape == (2, 2) else "")
+                             + f", got shape {pm.shape}")
+        chosen = min(close, key=lambda i: _orthogonal_distance(peaks[i][1], pm))
+    elif ambiguous:
+        import warnings
+
+        sep = _orthogonal_distance(peaks[close[1]][1], peaks[0][1])
+        apart = "one of them mirrored" if sep > np.pi else f"{np.degrees(sep):.0f} deg apart"
+        warnings.warn(
+            f"{what}: the alignment is ambiguous: {len(close)} distinct peaks within "
+            f"{100 * ambiguous_tol:g} % (best {best:.4g}, next {peaks[close[1]][0]:.4g}; "
+            f"{apart}), the signal is nearly symmetric; pass prefer= (e.g. the neighbouring "
+            f"frame's rotation) to pick the consistent one",
+            AmbiguousRotationWarning, stacklevel=4)
+    return chosen, ambiguous
 
 
 def _correlation_grid(f: np.ndarray, g: np.ndarray, l_max: int, n_beta: int, n_ang: int):
@@ -302,11 +374,15 @@ def _reflect_coefficients(c: np.ndarray, l_max: int) -> np.ndarray:
 def align_sphere(source_points: np.ndarray, source_values: np.ndarray, source_weights: np.ndarray,
                  target_points: np.ndarray, target_values: np.ndarray, target_weights: np.ndarray,
                  l_max: int = 12, n_grid: int | None = None, allow_reflection: bool = False,
-                 n_refine: int = 3) -> RotationFit:
+                 n_refine: int = 3, *, prefer: np.ndarray | None = None,
+                 ambiguous_tol: float = AMBIGUOUS_PEAKS) -> RotationFit:
     """The rotation of the sphere that best maps a source signal onto a target signal.
 
     Finds ``R`` maximizing ``∫ g(x) f(R^{-1} x) dx``: the source point ``x`` corresponds to the
-    target point ``R x``.
+    target point ``R x``. Besides the best peak of the correlation, the best few distinct peaks
+    are refined too (``RotationFit.candidates``); when the second is within ``ambiguous_tol``
+    of the best, the signal is (nearly) symmetric: an :class:`AmbiguousRotationWarning` says so,
+    unless ``prefer`` picks among them.
 
     Parameters
     ----------
@@ -323,7 +399,14 @@ def align_sphere(source_points: np.ndarray, source_values: np.ndarray, source_we
     allow_reflection : bool
         Also try orientation-reversing maps (``R diag(1, 1, -1)``).
     n_refine : int
-        Number of best grid rotations refined by local optimization.
+        Number of best grid rotations refined by local optimization (plus the seeds of up to
+        three further distinct peaks).
+    prefer : (3, 3) float64, optional
+        A rotation the result should be consistent with (e.g. the neighbouring frame's): among
+        the peaks within ``ambiguous_tol`` of the best, the one nearest ``prefer`` is returned.
+    ambiguous_tol : float
+        Relative gap between the best and the second-best peak below which the alignment is
+        ambiguous.
 
     Returns
     -------
@@ -331,12 +414,54 @@ def align_sphere(source_points: np.ndarray, source_values: np.ndarray, source_we
     """
     f = sph_harm_coefficients(source_points, source_values, source_weights, l_max)
     g = sph_harm_coefficients(target_points, target_values, target_weights, l_max)
-    return align_sphere_coefficients(f, g, l_max, n_grid, allow_reflection, n_refine)
+    return align_sphere_coefficients(f, g, l_max, n_grid, allow_reflection, n_refine,
+                                     prefer=prefer, ambiguous_tol=ambiguous_tol)
+
+
+def _grid_maxima(grid: np.ndarray) -> np.ndarray:
+    """Flat indices of the local maxima of a (beta, alpha, gamma) correlation grid (periodic in
+    alpha and gamma), highest first."""
+    is_max = np.ones(grid.shape, bool)
+    for db in (-1, 0, 1):
+        for da in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                if db == da == dc == 0:
+                    continue
+                nb = np.roll(grid, (db, da, dc), axis=(0, 1, 2))
+                if db == 1:
+                    nb[0] = -np.inf
+                elif db == -1:
+                    nb[-1] = -np.inf
+                is_max &= grid >= nb
+    idx = np.flatnonzero(is_max)
+    return idx[np.argsort(grid.ravel()[idx])[::-1]]
+
+
+def _distinct_seeds(grid: np.ndarray, betas: np.ndarray, angs: np.ndarray, n_refine: int,
+                    n_extra: int, min_sep: float) -> list[int]:
+    """Flat grid indices to refine: the ``n_refine`` highest, then the highest local maxima
+    (up to ``n_extra``) at least ``min_sep`` (radians) from every seed kept."""
+    order = np.argsort(grid.ravel())[::-1]
+    seeds = [int(k) for k in order[:max(n_refine, 1)]]
+    mats = [euler_zyz_to_matrix(angs[ia], betas[ib], angs[ic])
+            for ib, ia, ic in (np.unravel_index(k, grid.shape) for k in seeds)]
+    extra = 0
+    for k in _grid_maxima(grid):
+        if extra >= n_extra:
+            break
+        ib, ia, ic = np.unravel_index(int(k), grid.shape)
+        m = euler_zyz_to_matrix(angs[ia], betas[ib], angs[ic])
+        if all(_orthogonal_distance(m, q) > min_sep for q in mats):
+            seeds.append(int(k))
+            mats.append(m)
+            extra += 1
+    return seeds
 
 
 def align_sphere_coefficients(f: np.ndarray, g: np.ndarray, l_max: int,
                               n_grid: int | None = None, allow_reflection: bool = False,
-                              n_refine: int = 3) -> RotationFit:
+                              n_refine: int = 3, *, prefer: np.ndarray | None = None,
+                              ambiguous_tol: float = AMBIGUOUS_PEAKS) -> RotationFit:
     """:func:`align_sphere` from spherical-harmonic coefficients (``(l_max+1)**2`` each)."""
     n_ang = int(n_grid or max(4 * l_max, 32))
     n_beta = max(n_ang // 2, 16)
@@ -345,20 +470,28 @@ def align_sphere_coefficients(f: np.ndarray, g: np.ndarray, l_max: int,
     norm = max(nf * ng, 1e-300)
     candidates = [(False, f)] + ([(True, _reflect_coefficients(f, l_max))] if allow_reflection
                                  else [])
-    best = (-np.inf, None, False)
     angs = 2 * np.pi * np.arange(n_ang) / n_ang
+    step = 2 * np.pi / n_ang
+    min_sep = 3 * step  # peaks closer than this are one peak
+    found = []  # (value, matrix, reflected)
     for reflected, fc in candidates:
         betas, grid = _correlation_grid(fc, g, l_max, n_beta, n_ang)
-        flat = np.argsort(grid.ravel())[::-1][: max(n_refine, 1)]
-        for k in flat:
+        for k in _distinct_seeds(grid, betas, angs, n_refine, 5, min_sep):
             ib, ia, ic = np.unravel_index(k, grid.shape)
-            val, r = _refine(fc, g, l_max, angs[ia], betas[ib], angs[ic], 2 * np.pi / n_ang)
-            if val > best[0]:
-                best = (val, r, reflected)
-    val, r, reflected = best
-    if reflected:
-        r = r @ np.diag([1.0, 1.0, -1.0])
-    return RotationFit(r, float(np.clip(val / norm, 0.0, 1.0)), reflected)
+            val, r = _refine(fc, g, l_max, angs[ia], betas[ib], angs[ic], step)
+            if reflected:
+                r = r @ np.diag([1.0, 1.0, -1.0])
+            found.append((val, r, reflected))
+    found.sort(key=lambda p: -p[0])
+    peaks = []
+    for p in found:
+        if all(_orthogonal_distance(p[1], q[1]) > min_sep for q in peaks):
+            peaks.append((p[0], p[1], p[2], 0.0))
+    chosen, ambiguous = _choose_peak(peaks, prefer, ambiguous_tol, "align_sphere")
+    val, r, reflected, _ = peaks[chosen]
+    cands = tuple((q[1], float(np.clip(q[0] / norm, 0.0, 1.0)), 0.0) for q in peaks)
+    return RotationFit(r, float(np.clip(val / norm, 0.0, 1.0)), reflected, 0.0, cands,
+                       ambiguous, chosen != 0)
 
 
 def _local_grid(f, g, l_max, alphas, betas, gammas):
@@ -404,8 +537,13 @@ def _expmap(w: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 def align_circular(source: np.ndarray, target: np.ndarray, radial_weights: np.ndarray | None = None,
-                   allow_reflection: bool = False) -> RotationFit:
+                   allow_reflection: bool = False, *, prefer: float | np.ndarray | None = None,
+                   ambiguous_tol: float = AMBIGUOUS_PEAKS) -> RotationFit:
     """The rotation angle that best maps a source polar-grid signal onto a target one.
+
+    The best few distinct peaks of the circular cross-correlation are kept
+    (``RotationFit.candidates``); when the second is within ``ambiguous_tol`` of the best, an
+    :class:`AmbiguousRotationWarning` says so, unless ``prefer`` picks among them.
 
     Parameters
     ----------
@@ -415,6 +553,11 @@ def align_circular(source: np.ndarray, target: np.ndarray, radial_weights: np.nd
         Weight of each ring (e.g. the radius, for area weighting).
     allow_reflection : bool
         Also try ``theta -> -theta``.
+    prefer : float or (2, 2) float64, optional
+        An angle (radians) or map the result should be consistent with (a neighbouring
+        frame's): among the peaks within ``ambiguous_tol`` of the best, the nearest.
+    ambiguous_tol : float
+        Relative gap between the best and second-best peak below which it is ambiguous.
 
     Returns
     -------
@@ -433,22 +576,37 @@ def align_circular(source: np.ndarray, target: np.ndarray, radial_weights: np.nd
     n = f.shape[1]
     norm = max(np.sqrt(np.sum(w[:, None] * f * f) * np.sum(w[:, None] * g * g)), 1e-300)
     G = np.fft.fft(g, axis=1)
-    best = (-np.inf, 0.0, False)
+    min_sep = max(2, n // 32)  # bins: maxima closer than this are one peak
+    found = []  # (value, angle, reflected)
     for reflected in ([False, True] if allow_reflection else [False]):
         fr = np.roll(f[:, ::-1], 1, axis=1) if reflected else f  # f(-θ) on the same grid
         # c[τ] = Σ_r w Σ_θ f(θ) g(θ + τ)
         c = np.fft.ifft(np.conj(np.fft.fft(fr, axis=1)) * G, axis=1).real
         c = (w[:, None] * c).sum(axis=0)
-        k = int(np.argmax(c))
-        y0, y1, y2 = c[(k - 1) % n], c[k], c[(k + 1) % n]
-        den = y0 - 2 * y1 + y2
-        off = 0.5 * (y0 - y2) / den if abs(den) > 1e-300 else 0.0
-        val = y1 - 0.25 * (y0 - y2) * off
-        if val > best[0]:
-            best = (val, 2 * np.pi * (k + off) / n, reflected)
-    val, ang, reflected = best
-    ca, sa = np.cos(ang), np.sin(ang)
-    mat = np.array([[ca, -sa], [sa, ca]])
-    if reflected:
-        mat = mat @ np.diag([1.0, -1.0])
-    return RotationFit(mat, float(np.clip(val / norm, 0.0, 1.0)), reflected, float(ang))
+        y0, y2 = np.roll(c, 1), np.roll(c, -1)
+        maxima = np.flatnonzero((c >= y0) & (c >= y2))
+        maxima = maxima[np.argsort(c[maxima])[::-1]]
+        kept: list[int] = []
+        for k in maxima.tolist():
+            if all(min(abs(k - j), n - abs(k - j)) >= min_sep for j in kept):
+                kept.append(k)
+            if len(kept) == 4:
+                break
+        for k in kept:
+            den = y0[k] - 2 * c[k] + y2[k]
+            off = 0.5 * (y0[k] - y2[k]) / den if abs(den) > 1e-300 else 0.0
+            found.append((c[k] - 0.25 * (y0[k] - y2[k]) * off, 2 * np.pi * (k + off) / n,
+                          reflected))
+    found.sort(key=lambda p: -p[0])
+
+    def matrix(ang, reflected):
+        ca, sa = np.cos(ang), np.sin(ang)
+        mat = np.array([[ca, -sa], [sa, ca]])
+        return mat @ np.diag([1.0, -1.0]) if reflected else mat
+
+    peaks = [(v, matrix(a, r), r, float(a)) for v, a, r in found]
+    chosen, ambiguous = _choose_peak(peaks, prefer, ambiguous_tol, "align_circular")
+    val, mat, reflected, ang = peaks[chosen]
+    cands = tuple((q[1], float(np.clip(q[0] / norm, 0.0, 1.0)), q[3]) for q in peaks)
+    return RotationFit(mat, float(np.clip(val / norm, 0.0, 1.0)), reflected, ang, cands,
+                       ambiguous, chosen != 0)
