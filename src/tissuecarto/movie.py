@@ -690,12 +690,11 @@ def align_frame(wrapped: Mesh, report: dict, target: Mesh, keyframe: Mesh, optio
 
 
 def _read_pattern_volume(path: str, axes: str | None, voxel_size, channels: list):
-    """One frame's volume for pattern alignment: the movie's channels, in memory."""
+    """One frame's volume for pattern alignment: the movie's channels, read lazily."""
     from .io.volumes import read_volume
 
-    v = read_volume(path, axes=axes, voxel_size=voxel_size)
-    data = np.asarray(v.data)
-    return v.replace(data=data[list(channels)] if channels else data)
+    v = read_volume(path, axes=axes, voxel_size=voxel_size, lazy=True)
+    return v.select_channels(channels)  # lazy: stabilize reads the blocks near the surface
 
 
 def _wrap_task(source: Mesh, target: Mesh, keyframe: Mesh, regime: str, options: dict,
@@ -729,14 +728,11 @@ def project_frame(mesh: Mesh, image_path: str, voxel_size, axes: str | None, par
     from .projection import project
 
     t0 = time.perf_counter()
-    vol = read_volume(image_path, axes=axes, voxel_size=voxel_size)
-    if params["channels"]:
-        vol = vol.replace(data=vol.data[list(params["channels"])])
+    vol = read_volume(image_path, axes=axes, voxel_size=voxel_size, lazy=True)
+    vol = vol.select_channels(params["channels"])  # lazy: project reads the touched chunks
     if params["normalize"] == "quantiles":
         lim = None if limits is None else np.asarray(limits, dtype=np.float64)
         vol, _ = normalize_quantiles(vol, tuple(params["quantiles"]), limits=lim)
-    else:
-        vol = vol.replace(data=np.asarray(vol.data, dtype=np.float32))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         proj = project(mesh, vol, offsets=params["offsets"], grid=params["grid"],
@@ -1036,10 +1032,9 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
             from .io.volumes import normalize_quantiles, read_volume
 
             k0 = cfg.keyframes[0].t
-            v0 = read_volume(frames[k0].image_path, axes=cfg.axes, voxel_size=cfg.voxel_size)
-            if cfg.channels:
-                v0 = v0.replace(data=v0.data[list(cfg.channels)])
-            _, lim = normalize_quantiles(v0, cfg.quantiles)
+            v0 = read_volume(frames[k0].image_path, axes=cfg.axes, voxel_size=cfg.voxel_size,
+                             lazy=True).select_channels(cfg.channels)
+            _, lim = normalize_quantiles(v0, cfg.quantiles)  # slab by slab, no copy
             limits = np.asarray(lim).tolist()
         phash = {t: _hash({"wrap": whash(t), "image": _image_identity(frames[t].image_path),
                            "voxel_size": cfg.voxel_size, "axes": cfg.axes, "params": params,

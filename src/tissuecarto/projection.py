@@ -587,10 +587,17 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
         nvals, nfaces = mesh.normals, mesh.normal_faces
     else:
         nvals, nfaces = mesh.vertex_normals, mesh.faces
-    channels = [vol.data[c] if order <= 1 else
-                ndimage.spline_filter(vol.data[c], order=order, output=np.float32)
-                for c in range(n_c)]
-    # pixel chunks small enough for the caches: every step below is a vectorized pass
+    lazy = vol.lazy and order <= 1
+    if lazy:  # read per channel only the blocks the samples touch (see below)
+        channels = [None] * n_c
+        transforms = [None if vol.data.transform is None else tuple(vol.data.transform[c])
+                      for c in range(n_c)]
+    else:
+        transforms = [None] * n_c
+        channels = [np.asarray(vol.data[c]) if order <= 1 else
+                    ndimage.spline_filter(np.asarray(vol.data[c], dtype=np.float32),
+                                          order=order, output=np.float32)
+                    for c in range(n_c)]
     # per-face corner positions and normals side by side: one gather per pixel chunk
     face_vals = np.ascontiguousarray(np.concatenate(
         [mesh.vertices[mesh.faces].reshape(-1, 9), nvals[nfaces].reshape(-1, 9)], axis=1).T)
@@ -598,7 +605,9 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
     shift = (-origin * inv_vs).astype(np.float32)
     scale = inv_vs.astype(np.float32)
 
-    def work(sl: slice) -> int:
+    def surface(sl: slice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pixels of chunk ``sl``, their positions (3, q) µm and unit normals (3, q), float32
+        (also written into the position and normal images)."""
         pix = raster.pixels[sl]
         b0, b1, b2 = np.ascontiguousarray(raster.bary[sl].T)
         fv = face_vals.take(raster.faces[sl], axis=1)  # (18, q) contiguous rows
@@ -616,26 +625,62 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
         for d in range(3):  # row by row: the fast scatter path
             pos_img[d, pix] = pos[d]
             nrm_img[d, pix] = nrm[d]
-        # voxel coordinates in float32 (3e-5 voxel resolution at 500 voxels)
+        return pix, pos, nrm
+
+    def layer_coords(pos: np.ndarray, nrm: np.ndarray):
+        """Voxel coordinates (3, q) float32 of each layer's samples (3e-5 voxel resolution at
+        500 voxels)."""
         base = pos * scale[:, None] + shift[:, None]
         step = nrm * scale[:, None]
-        for c in range(n_c):
-            for k, o in enumerate(offs):
-                coords = base + np.float32(o) * step
+        for o in offs:
+            yield base + np.float32(o) * step
+
+    def sample(pix, pos, nrm, chans) -> None:
+        for k, coords in enumerate(layer_coords(pos, nrm)):
+            for c in chans:
                 if order == 1:
-                    data[c, k, pix] = sample_trilinear(channels[c], coords)
+                    data[c, k, pix] = sample_trilinear(channels[c], coords,
+                                                       transform=transforms[c])
+                elif order == 0 and lazy:
+                    data[c, k, pix] = _sample_nearest(channels[c], coords, transforms[c])
                 else:
                     data[c, k, pix] = ndimage.map_coordinates(
                         channels[c], coords, order=order, mode="constant", cval=np.nan,
                         prefilter=False, output=np.float32)
-        return sl.stop - sl.start
 
     # pixel chunks small enough for the caches; chunks write disjoint pixels, so threads can
     # share them (numpy releases the GIL in these passes)
     slices = [slice(a, min(a + _PIXEL_CHUNK, n_pix)) for a in range(0, n_pix, _PIXEL_CHUNK)]
-    for done in _map(work, slices, workers):
-        if progress is not None:
-            progress(n_c * n_l * done / n_pix)
+    all_c = list(range(n_c))
+    if not lazy:
+        def work(sl: slice) -> int:
+            sample(*surface(sl), all_c)
+            return sl.stop - sl.start
+
+        for done in _map(work, slices, workers):
+            if progress is not None:
+                progress(n_c * n_l * done / n_pix)
+    else:
+        # lazy volume: the surface first, then per channel the blocks (file chunks) that the
+        # samples of all layers touch are read into an array whose other pages stay untouched
+        # (so a worker holds the uint16 blocks around the surface, never a float copy), then
+        # sampled; the intensity transform (normalization) is applied to the corner values
+        parts = list(_map(surface, slices, workers))
+        blocks = []
+        for c in all_c:
+            support = 1.0 if order == 1 else 0.5
+            channels[c], nb = vol.data.read_touched(
+                c, (q for _, pos, nrm in parts for q in layer_coords(pos, nrm)), support)
+            blocks.append(nb)
+
+            def work_c(part, c=c) -> int:
+                sample(*part, [c])
+                return len(part[0])
+
+            for done in _map(work_c, parts, workers):
+                if progress is not None:
+                    progress(n_l * done / n_pix)
+            channels[c] = None
     params = {
         "mesh": mesh.name, "n_vertices": mesh.n_vertices, "n_faces": mesh.n_faces,
         "volume": vol.name, "volume_shape": list(vol.shape), "origin": list(vol.origin),
@@ -643,6 +688,8 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
         "normals_from": "file" if mesh.normals is not None
         else "vertex", "grid": grid,
     }
+    if lazy:
+        params["blocks_read"] = blocks
     return Projection(
         data=data.reshape(n_c, n_l, grid, grid),
         positions=pos_img.reshape(3, grid, grid),
@@ -688,7 +735,8 @@ def _blend(values: np.ndarray, corners: np.ndarray, bary: np.ndarray) -> np.ndar
     return out
 
 
-def sample_trilinear(volume: np.ndarray, coords: np.ndarray) -> np.ndarray:
+def sample_trilinear(volume: np.ndarray, coords: np.ndarray, *,
+                     transform: tuple[float, float, float] | None = None) -> np.ndarray:
     """Trilinear interpolation of a 3D array at fractional voxel coordinates.
 
     Same values as ``scipy.ndimage.map_coordinates(volume, coords, order=1, mode="constant",
@@ -701,14 +749,29 @@ def sample_trilinear(volume: np.ndarray, coords: np.ndarray) -> np.ndarray:
         Any real dtype; float32 arithmetic.
     coords : (3, p) float
         Voxel coordinates (z, y, x) of the sample points.
+    transform : (low, scale, clip), optional
+        An intensity transform applied to the eight corner values before blending, in
+        float32: ``(value - low) * scale``, clipped to [0, 1] when ``clip`` (what
+        :func:`tissuecarto.io.volumes.normalize_quantiles` computes for a whole volume: the
+        same result without the float copy of the volume).
 
     Returns
     -------
     (p,) float32
     """
     vol = np.asarray(volume)
+    if transform is not None:
+        from .io.volumes import _apply_limits
+
+        def corner(v):
+            return _apply_limits(v, *transform)
+    else:
+        def corner(v):
+            return v.astype(np.float32, copy=False)
     nz, ny, nx = vol.shape
     if min(nz, ny, nx) < 2:
+        if transform is not None:
+            vol = corner(np.array(vol, dtype=np.float32))
         return ndimage.map_coordinates(vol, coords, order=1, mode="constant", cval=np.nan,
                                        prefilter=False, output=np.float32)
     flat = vol.reshape(-1) if vol.flags.c_contiguous else np.ascontiguousarray(vol).reshape(-1)
@@ -736,8 +799,8 @@ def sample_trilinear(volume: np.ndarray, coords: np.ndarray) -> np.ndarray:
 
     def lerp_x(offset: int) -> np.ndarray:
         # shifted views of the flat array: no index arithmetic per corner
-        lo_v = flat[offset:].take(base).astype(np.float32, copy=False)
-        hi_v = flat[offset + 1:].take(base).astype(np.float32, copy=False)
+        lo_v = corner(flat[offset:].take(base))
+        hi_v = corner(flat[offset + 1:].take(base))
         hi_v -= lo_v
         hi_v *= fx
         hi_v += lo_v
@@ -757,6 +820,18 @@ def sample_trilinear(volume: np.ndarray, coords: np.ndarray) -> np.ndarray:
     if not all_ok:
         c00[~ok] = np.nan
     return c00
+
+
+def _sample_nearest(volume: np.ndarray, coords: np.ndarray, transform) -> np.ndarray:
+    """Order-0 sampling (``map_coordinates(order=0, cval=nan)``) followed by the intensity
+    transform of :func:`sample_trilinear` (the same as transforming first: no blending)."""
+    vals = ndimage.map_coordinates(volume, coords, order=0, mode="constant", cval=np.nan,
+                                   prefilter=False, output=np.float32)
+    if transform is None:
+        return vals
+    from .io.volumes import _apply_limits
+
+    return _apply_limits(vals, *transform)
 
 
 # ----------------------------------------------------------------------------- fields

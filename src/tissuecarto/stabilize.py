@@ -58,16 +58,73 @@ def _sample_matrix(faces: np.ndarray, n: int) -> sp.csr_matrix:
     return sp.csr_matrix((vals, (rows, cols)), shape=(m * len(_BARY), n))
 
 
-def _channels(volume, sigma: float) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
-    """Float32 channels (smoothed with a Gaussian of ``sigma`` µm), 1 / voxel size, origin."""
-    data = np.asarray(volume.data)
+# volumes up to this many voxels are smoothed whole; larger (and lazy) ones block by block
+# where the samples are (the same values: the blocks are filtered with a halo of the kernel's
+# radius, and at the volume's faces the crop's faces are the volume's)
+_WHOLE_VOXELS = 1 << 24
+_BLOCK = 32
+
+
+class _Smoothed:
+    """One channel smoothed with a Gaussian, as a float32 (z, y, x) array ``values``; for a big
+    or lazy volume only the blocks around the points given to :meth:`ensure` are computed (the
+    others stay zero, their pages never touched), so memory follows the surface, not the
+    volume."""
+
+    def __init__(self, volume, c: int, sigma_vox: np.ndarray) -> None:
+        self.volume, self.c = volume, c
+        self.sigma = np.asarray(sigma_vox, dtype=np.float64)
+        shape = tuple(int(n) for n in volume.shape)
+        self.shape = np.asarray(shape)
+        self.whole = not getattr(volume, "lazy", False) and int(np.prod(shape)) <= _WHOLE_VOXELS
+        if self.whole:
+            self.values = self._filtered(((0, shape[0]), (0, shape[1]), (0, shape[2])))
+            return
+        # scipy's kernel radius for truncate=4
+        self.radius = np.array([int(4.0 * sd + 0.5) if sd > 0 else 0 for sd in self.sigma])
+        self.block = np.asarray(getattr(volume.data, "block", None) or (_BLOCK,) * 3)
+        self.values = np.zeros(shape, dtype=np.float32)
+        self.done = np.zeros(tuple(int(n) for n in -(-self.shape // self.block)), dtype=bool)
+
+    def _filtered(self, box) -> np.ndarray:
+        (z0, z1), (y0, y1), (x0, x1) = box
+        ch = np.asarray(self.volume.data[self.c, z0:z1, y0:y1, x0:x1], dtype=np.float32)
+        if np.any(self.sigma > 0):
+            ch = ndimage.gaussian_filter(ch, self.sigma, mode="nearest")
+        return np.ascontiguousarray(ch, dtype=np.float32)
+
+    def ensure(self, vox: np.ndarray, support: float) -> None:
+        """Compute the blocks that trilinear samples within ``support`` voxels of ``vox``
+        (3, k) read."""
+        if self.whole:
+            return
+        from .io.volumes import _mark_blocks
+
+        need = np.zeros_like(self.done)
+        _mark_blocks(need, vox, self.shape, self.block, support)
+        need &= ~self.done
+        if not need.any():
+            return
+        blk, r, n = self.block, self.radius, self.shape
+        for bz, by in zip(*np.nonzero(need.any(axis=2))):
+            row = need[bz, by].astype(np.int8)
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], row, [0]])))
+            for a, b in zip(edges[::2], edges[1::2]):
+                lo = np.array([bz * blk[0], by * blk[1], a * blk[2]])
+                hi = np.minimum(np.array([lo[0] + blk[0], lo[1] + blk[1], b * blk[2]]), n)
+                clo, chi = np.maximum(lo - r, 0), np.minimum(hi + r, n)
+                sm = self._filtered(tuple(zip(clo.tolist(), chi.tolist())))
+                inner = tuple(slice(int(lo[d] - clo[d]), int(hi[d] - clo[d])) for d in range(3))
+                self.values[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = sm[inner]
+        self.done |= need
+
+
+def _channels(volume, sigma: float) -> tuple[list[_Smoothed], np.ndarray, np.ndarray]:
+    """The channels smoothed with a Gaussian of ``sigma`` µm (:class:`_Smoothed`), 1 / voxel
+    size, origin."""
     vs = np.asarray(volume.voxel_size, dtype=np.float64)
-    out = []
-    for c in range(data.shape[0]):
-        ch = np.asarray(data[c], dtype=np.float32)
-        if sigma > 0:
-            ch = ndimage.gaussian_filter(ch, sigma / vs, mode="nearest")
-        out.append(np.ascontiguousarray(ch, dtype=np.float32))
+    sig = (sigma / vs) if sigma > 0 else np.zeros(3)
+    out = [_Smoothed(volume, c, sig) for c in range(int(volume.data.shape[0]))]
     return out, 1.0 / vs, np.asarray(volume.origin, dtype=np.float64)
 
 
@@ -77,7 +134,9 @@ def _sample(chans, inv_vs, origin, pts: np.ndarray, grad: bool = False):
     from .projection import sample_trilinear
 
     vox = ((pts - origin) * inv_vs).T  # (3, k)
-    vals = np.stack([sample_trilinear(ch, vox) for ch in chans]).astype(np.float64)
+    for ch in chans:
+        ch.ensure(vox, 2.0 if grad else 1.0)
+    vals = np.stack([sample_trilinear(ch.values, vox) for ch in chans]).astype(np.float64)
     if not grad:
         return vals
     g = np.empty(vals.shape + (3,))
@@ -85,8 +144,8 @@ def _sample(chans, inv_vs, origin, pts: np.ndarray, grad: bool = False):
         e = np.zeros((3, 1))
         e[d] = 1.0
         for c, ch in enumerate(chans):
-            hi = sample_trilinear(ch, vox + e)
-            lo = sample_trilinear(ch, vox - e)
+            hi = sample_trilinear(ch.values, vox + e)
+            lo = sample_trilinear(ch.values, vox - e)
             g[c, :, d] = (hi.astype(np.float64) - lo) * (0.5 * inv_vs[d])
     return vals, g
 

@@ -23,8 +23,10 @@ import numpy as np
 from ..errors import VolumeFormatError
 
 __all__ = [
+    "LazyArray",
     "Volume",
     "VolumeMetadataWarning",
+    "channel_quantiles",
     "normalize_quantiles",
     "read_volume",
     "subsample",
@@ -69,6 +71,11 @@ class Volume:
     metadata: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if isinstance(self.data, LazyArray):  # read on demand: kept as it is
+            object.__setattr__(self, "voxel_size", _check_triple(self.voxel_size, "voxel_size",
+                                                                 True))
+            object.__setattr__(self, "origin", _check_triple(self.origin, "origin", False))
+            return
         data = np.asarray(self.data)
         if data.ndim == 3:
             data = data[None]
@@ -99,6 +106,25 @@ class Volume:
         return (np.asarray(positions, dtype=np.float64) - np.asarray(self.origin)) / np.asarray(
             self.voxel_size)
 
+    @property
+    def lazy(self) -> bool:
+        """True when ``data`` is a :class:`LazyArray` (read from the file on demand)."""
+        return isinstance(self.data, LazyArray)
+
+    def select_channels(self, channels: Sequence[int] | None) -> Volume:
+        """The volume with only ``channels`` (indices, in that order); ``None`` or empty: all.
+        A lazy volume stays lazy (nothing is read)."""
+        if not channels:
+            return self
+        idx = [int(c) for c in channels]
+        bad = [c for c in idx if not -self.n_channels <= c < self.n_channels]
+        if bad:
+            raise ValueError(f"volume {self.name!r} has {self.n_channels} channel(s); no "
+                             f"channel {bad[0]}")
+        if self.lazy:
+            return self.replace(data=self.data.with_channels(idx))
+        return self.replace(data=self.data[idx])
+
     def replace(self, **changes) -> Volume:
         kw = {"data": self.data, "voxel_size": self.voxel_size, "origin": self.origin, "name": self.name,
                   "metadata": dict(self.metadata)}
@@ -125,7 +151,7 @@ def _check_triple(value, what: str, positive: bool) -> tuple[float, float, float
 # ----------------------------------------------------------------------------- reading
 def read_volume(path: str | os.PathLike, axes: str | None = None,
                 voxel_size: Sequence[float] | float | None = None, dataset: str | None = None,
-                time: int | None = None) -> Volume:
+                time: int | None = None, *, lazy: bool = False) -> Volume:
     """Read a 3D (multichannel) image and its voxel size.
 
     Parameters
@@ -144,6 +170,11 @@ def read_volume(path: str | os.PathLike, axes: str | None = None,
         ilastik's ``exported_data``, or the first OME-Zarr resolution level.
     time : int, optional
         Time index to read when the array has a ``T`` axis longer than one.
+    lazy : bool
+        Read nothing yet: ``data`` is a :class:`LazyArray` that reads the boxes asked for
+        (Zarr / OME-Zarr chunk by chunk, uncompressed TIFF through a memory map), so that
+        :func:`tissuecarto.projection.project` reads only the chunks its samples touch. Files
+        that cannot be read in parts (HDF5, compressed TIFF) are read whole, as without it.
 
     Returns
     -------
@@ -194,7 +225,12 @@ def read_volume(path: str | os.PathLike, axes: str | None = None,
                 raise VolumeFormatError(
                     f"{path}: cannot tell the axis order of a {arr.ndim}D array of shape "
                     f"{tuple(arr.shape)} (file says {file_axes!r}); pass axes, e.g. 'ZCYX'")
-    data, used_time = _to_czyx(arr, ax, time, path)
+    if lazy and (isinstance(arr, np.memmap) or not isinstance(arr, np.ndarray)):
+        data = LazyArray(arr, ax, time, path=path)
+        used_time = data.time
+        meta["lazy"] = True
+    else:
+        data, used_time = _to_czyx(arr, ax, time, path)
     meta.update(axes=ax, shape=[int(s) for s in np.shape(arr)])
     if used_time is not None:
         meta["time"] = used_time
@@ -227,14 +263,13 @@ def _normalize_axes(axes: str, path) -> str:
     return ax
 
 
-def _to_czyx(arr, ax: str, time: int | None, path):
-    """Select the time point and order the axes as (C, Z, Y, X); reads only what is needed."""
-    ax = _normalize_axes(ax, path)
+def _czyx_index(shape, ax: str, time: int | None, path):
+    """The index selecting the time point, the kept axis letters, and the time used."""
     index: list = []
     kept = []
     used_time = None
     for i, a in enumerate(ax):
-        n = arr.shape[i]
+        n = shape[i]
         if a == "T":
             if time is None:
                 if n != 1:
@@ -253,12 +288,245 @@ def _to_czyx(arr, ax: str, time: int | None, path):
             kept.append(a)
     if "T" not in ax and time not in (None, 0):
         raise VolumeFormatError(f"{path}: time={time} given but the file has no T axis")
+    return index, kept, used_time
+
+
+def _to_czyx(arr, ax: str, time: int | None, path):
+    """Select the time point and order the axes as (C, Z, Y, X); reads only what is needed."""
+    ax = _normalize_axes(ax, path)
+    index, kept, used_time = _czyx_index(arr.shape, ax, time, path)
     sub = np.asarray(arr[tuple(index)])
     if "C" not in kept:
         sub = sub[None]
         kept = ["C"] + kept
     order = [kept.index(a) for a in "CZYX"]
     return np.ascontiguousarray(np.transpose(sub, order)), used_time
+
+
+_DEFAULT_BLOCK = (32, 32, 32)  # voxels per block of a source without chunks (a memory map)
+
+
+class LazyArray:
+    """A (c, z, y, x) view of a stored array (Zarr, memory-mapped TIFF) read box by box.
+
+    Indexing with integers and slices (``a[c, z0:z1, y0:y1, x0:x1]``) reads only that box
+    from the file and returns a numpy array; ``np.asarray(a)`` reads everything. An optional
+    intensity transform per channel, ``clip((value - low) * scale, 0, 1)`` in float32 (what
+    :func:`normalize_quantiles` computes), is applied to what is read, so a normalized lazy
+    volume never holds a float copy of the whole volume; :func:`tissuecarto.projection.project`
+    applies it to the eight corner values of each trilinear sample instead (the same values).
+
+    Parameters
+    ----------
+    source : array-like
+        The stored array (``shape``, ``dtype``, numpy-style slicing), e.g. a ``zarr.Array``.
+    axes : str
+        Its axis letters from ``TCZYX``.
+    time : int, optional
+        Time index when ``axes`` has a ``T`` longer than one.
+    channels : sequence of int, optional
+        Source channels to expose, in order (default all).
+    transform : (c, 3) float, optional
+        Per exposed channel ``(low, scale, clip)``: values become
+        ``(value - low) * scale``, clipped to [0, 1] where ``clip`` is nonzero.
+    path : path, optional
+        For error messages.
+    """
+
+    def __init__(self, source, axes: str, time: int | None = None,
+                 channels: Sequence[int] | None = None, transform: np.ndarray | None = None,
+                 path=None) -> None:
+        self.source = source
+        self.path = path
+        self.axes = _normalize_axes(axes, path)
+        index, _kept, self.time = _czyx_index(tuple(source.shape), self.axes, time, path)
+        self._index = index
+        n_src = int(source.shape[self.axes.index("C")]) if "C" in self.axes else 1
+        self.channels = list(range(n_src)) if channels is None else [
+            int(c) % n_src for c in channels]
+        zyx = [int(source.shape[self.axes.index(a)]) for a in "ZYX"]
+        self.shape = (len(self.channels), *zyx)
+        dt = np.dtype(source.dtype)
+        self.stored_dtype = np.dtype(np.float32) if dt in (np.float64, np.float16) else dt
+        self.transform = None if transform is None else np.asarray(transform, np.float64).reshape(
+            len(self.channels), 3)
+        self.dtype = np.dtype(np.float32) if self.transform is not None else self.stored_dtype
+        chunks = getattr(source, "chunks", None)
+        if chunks is not None and len(chunks) == len(self.axes):
+            self.block = tuple(max(1, int(chunks[self.axes.index(a)])) for a in "ZYX")
+        else:
+            self.block = _DEFAULT_BLOCK
+        self.boxes_read = 0  # number of reads from the source (diagnostics)
+
+    ndim = 4
+
+    @property
+    def nbytes(self) -> int:
+        return int(np.prod(self.shape)) * self.dtype.itemsize
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __repr__(self) -> str:
+        return (f"<LazyArray {self.shape} {self.dtype} of {type(self.source).__name__} "
+                f"{self.axes}, blocks {self.block}>")
+
+    def with_channels(self, channels: Sequence[int]) -> LazyArray:
+        """The same source with only these channels (indices into this array's channels)."""
+        src = [self.channels[int(c)] for c in channels]
+        tr = None if self.transform is None else self.transform[list(channels)]
+        return LazyArray(self.source, self.axes, self.time, src, tr, self.path)
+
+    def with_transform(self, transform: np.ndarray | None) -> LazyArray:
+        """The same source with a new per-channel ``(low, scale, clip)`` transform."""
+        return LazyArray(self.source, self.axes, self.time, self.channels, transform, self.path)
+
+    def read_raw(self, c: int, box: Sequence[tuple[int, int]]) -> np.ndarray:
+        """Channel ``c``'s box ``((z0, z1), (y0, y1), (x0, x1))`` as stored (no transform),
+        (z, y, x), float64 data as float32."""
+        idx = list(self._index)
+        keep = []
+        for i, a in enumerate(self.axes):
+            if a == "C":
+                idx[i] = self.channels[c]
+            elif a in "ZYX":
+                lo, hi = box["ZYX".index(a)]
+                idx[i] = slice(int(lo), int(hi))
+                keep.append(a)
+        self.boxes_read += 1
+        sub = np.asarray(self.source[tuple(idx)])
+        order = [keep.index(a) for a in "ZYX"]
+        if order != [0, 1, 2]:
+            sub = np.transpose(sub, order)
+        return sub.astype(self.stored_dtype, copy=False)
+
+    def apply_transform(self, c: int, values: np.ndarray) -> np.ndarray:
+        """Channel ``c``'s intensity transform applied to stored values (float32)."""
+        if self.transform is None:
+            return values
+        return _apply_limits(values, *self.transform[c])
+
+    def __getitem__(self, key) -> np.ndarray:
+        if not isinstance(key, tuple):
+            key = (key,)
+        if any(k is Ellipsis for k in key):
+            i = key.index(Ellipsis)
+            key = key[:i] + (slice(None),) * (4 - len(key) + 1) + key[i + 1:]
+        key = key + (slice(None),) * (4 - len(key))
+        if len(key) != 4 or not all(isinstance(k, (int, np.integer, slice)) for k in key):
+            raise IndexError("LazyArray takes integers and slices, e.g. a[c, z0:z1, :, :]")
+        out_shape = []
+        box, steps = [], []
+        for k, n in zip(key[1:], self.shape[1:]):
+            if isinstance(k, slice):
+                lo, hi, st = k.indices(n)
+                if st < 0:
+                    raise IndexError("LazyArray slices need a positive step")
+                box.append((lo, max(lo, hi)))
+                steps.append(slice(None, None, st))
+                out_shape.append(len(range(lo, hi, st)))
+            else:
+                j = int(k) % n if -n <= int(k) < n else None
+                if j is None:
+                    raise IndexError(f"index {k} out of range for size {n}")
+                box.append((j, j + 1))
+                steps.append(0)
+        cs = key[0]
+        chans = list(range(*cs.indices(self.shape[0]))) if isinstance(cs, slice) else [
+            int(cs) % self.shape[0]]
+        parts = []
+        for c in chans:
+            raw = self.read_raw(c, box)
+            parts.append(self.apply_transform(c, raw)[tuple(steps)])
+        out = np.stack(parts) if parts else np.empty((0, *out_shape), self.dtype)
+        return out if isinstance(cs, slice) else out[0]
+
+    def __array__(self, dtype=None, copy=None):
+        full = [(0, n) for n in self.shape[1:]]
+        out = np.stack([self.apply_transform(c, self.read_raw(c, full))
+                        for c in range(self.shape[0])])
+        return out if dtype is None else out.astype(dtype, copy=False)
+
+    def read_touched(self, c: int, coords: Sequence[np.ndarray], support: float = 1.0,
+                     ) -> tuple[np.ndarray, int]:
+        """Read the blocks that samples at ``coords`` need, into a full-shape array.
+
+        Parameters
+        ----------
+        c : int
+            Channel.
+        coords : sequence of (3, p) float
+            Voxel coordinates (z, y, x) of the sample points (NaN ignored).
+        support : float
+            Voxels needed on each side of a point beyond its floor (1: trilinear).
+
+        Returns
+        -------
+        data : (z, y, x) array
+            In the stored dtype (no transform), zeros outside the blocks read. It is allocated
+            with ``np.zeros``, so the pages of the blocks not read are never touched and take
+            no memory.
+        n_blocks : int
+            Blocks read (a block is a chunk of the stored array; 32^3 voxels for a memory map).
+        """
+        shape = np.asarray(self.shape[1:])
+        blk = np.asarray(self.block)
+        nb = -(-shape // blk)
+        touched = np.zeros(tuple(int(n) for n in nb), dtype=bool)
+        for q in coords:
+            _mark_blocks(touched, np.asarray(q), shape, blk, support)
+        out = np.zeros(tuple(int(n) for n in shape), dtype=self.stored_dtype)
+        n_blocks = 0
+        for bz, by in zip(*np.nonzero(touched.any(axis=2))):
+            row = touched[bz, by].astype(np.int8)
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], row, [0]])))
+            z0, y0 = bz * blk[0], by * blk[1]
+            z1, y1 = min(z0 + blk[0], shape[0]), min(y0 + blk[1], shape[1])
+            for a, b in zip(edges[::2], edges[1::2]):  # runs of touched blocks along x
+                x0, x1 = a * blk[2], min(b * blk[2], shape[2])
+                out[z0:z1, y0:y1, x0:x1] = self.read_raw(c, ((z0, z1), (y0, y1), (x0, x1)))
+                n_blocks += int(b - a)
+        return out, n_blocks
+
+
+def _mark_blocks(touched: np.ndarray, q: np.ndarray, shape: np.ndarray, blk: np.ndarray,
+                 support: float) -> None:
+    """Mark in ``touched`` (block grid) the blocks holding voxels within ``support`` voxels of
+    the points ``q`` (3, p)."""
+    ok = np.isfinite(q).all(axis=0)
+    if not ok.all():
+        q = q[:, ok]
+    if q.shape[1] == 0:
+        return
+    lo_b, hi_b = [], []
+    for d in range(3):
+        lo = np.clip(np.floor(q[d] - (support - 1.0)), 0, shape[d] - 1).astype(np.int64)
+        hi = np.clip(np.floor(q[d] + support), 0, shape[d] - 1).astype(np.int64)
+        lo_b.append(lo // blk[d])
+        hi_b.append(hi // blk[d])
+    span = max(int((h - lo).max()) for lo, h in zip(lo_b, hi_b))
+    for dz in range(span + 1):
+        for dy in range(span + 1):
+            for dx in range(span + 1):
+                d = (dz, dy, dx)
+                sel = ((lo_b[0] + dz <= hi_b[0]) & (lo_b[1] + dy <= hi_b[1])
+                       & (lo_b[2] + dx <= hi_b[2]))
+                if sel.any():
+                    touched[tuple(lo_b[k][sel] + d[k] for k in range(3))] = True
+
+
+def _apply_limits(values: np.ndarray, low: float, scale: float, clip: float) -> np.ndarray:
+    """float32 ``(values - low) * scale`` (clipped to [0, 1] when ``clip``): the arithmetic of
+    :func:`normalize_quantiles`, in place where ``values`` is already a float32 array."""
+    if values.dtype == np.float32 and values.flags.writeable and values.base is None:
+        out = values
+        out -= np.float32(low)
+    else:
+        out = np.subtract(values, np.float32(low), dtype=np.float32, casting="unsafe")
+    out *= np.float32(scale)
+    if clip:
+        np.clip(out, 0.0, 1.0, out=out)
+    return out
 
 
 def _unit_factor(unit, path) -> float | None:
@@ -481,33 +749,132 @@ def normalize_quantiles(volume: Volume, quantiles: tuple[float, float] = (0.01, 
     Returns
     -------
     normalized : Volume
-        float32 data ``(v - low) / (high - low)``.
+        float32 data ``(v - low) / (high - low)``. For a lazy volume (``read_volume(...,
+        lazy=True)``) nothing is computed: its :class:`LazyArray` gets the transform, applied
+        to what is read (and by :func:`tissuecarto.projection.project` to the corners of each
+        sample), so no float copy of the volume is made.
     limits : (c, 2) float64
         The (low, high) intensities used, to pass to the next frame.
+
+    Notes
+    -----
+    The quantiles are those of ``np.quantile`` (linear interpolation), computed without a copy
+    of the volume: for 8- and 16-bit integer data from a histogram built slab by slab (exact);
+    for other data of an in-memory volume with ``np.quantile``; for other data of a lazy
+    volume from a regular subsample of at most 2**22 voxels (approximate).
     """
     q = np.asarray(quantiles, dtype=np.float64)
     if q.shape != (2,) or not (0 <= q[0] < q[1] <= 1):
         raise ValueError(f"quantiles must be two increasing numbers in [0, 1], got {quantiles!r}")
     data = volume.data
+    if volume.lazy and data.transform is not None:
+        raise ValueError(f"volume {volume.name!r} is already normalized")
     if limits is None:
         limits = np.empty((volume.n_channels, 2))
         for c in range(volume.n_channels):
-            ch = data[c]
-            finite = ch[np.isfinite(ch)] if np.issubdtype(ch.dtype, np.floating) else ch
-            limits[c] = np.quantile(finite, q) if finite.size else (0.0, 1.0)
+            limits[c] = channel_quantiles(volume, c, q)
     limits = np.asarray(limits, dtype=np.float64)
     if limits.shape != (volume.n_channels, 2):
         raise ValueError(f"limits must have shape ({volume.n_channels}, 2), got {limits.shape}")
+    scales = np.array([1.0 / (hi - lo) if hi > lo else 1.0 for lo, hi in limits])
+    meta = dict(volume.metadata, normalized_limits=limits.tolist())
+    if volume.lazy:
+        transform = np.column_stack([limits[:, 0], scales, np.full(len(scales), float(clip))])
+        return volume.replace(data=data.with_transform(transform), metadata=meta), limits
     out = np.empty(data.shape, dtype=np.float32)
     for c in range(volume.n_channels):
-        lo, hi = limits[c]
-        scale = 1.0 / (hi - lo) if hi > lo else 1.0
-        np.subtract(data[c], np.float32(lo), out=out[c], dtype=np.float32, casting="unsafe")
-        out[c] *= np.float32(scale)
+        np.subtract(data[c], np.float32(limits[c, 0]), out=out[c], dtype=np.float32,
+                    casting="unsafe")
+        out[c] *= np.float32(scales[c])
     if clip:
         np.clip(out, 0.0, 1.0, out=out)
-    meta = dict(volume.metadata, normalized_limits=limits.tolist())
     return volume.replace(data=out, metadata=meta), limits
+
+
+_SLAB_VOXELS = 1 << 24  # voxels per slab when streaming a channel (histograms, subsamples)
+_SUBSAMPLE_VOXELS = 1 << 22
+_BINCOUNT_VOXELS = 1 << 20
+
+
+def _z_slabs(n_z: int, plane: int, multiple: int = 1):
+    """(z0, z1) slabs of about ``_SLAB_VOXELS`` voxels, a multiple of ``multiple`` planes
+    thick (a Zarr chunk's depth, so that no chunk is decoded twice)."""
+    step = max(1, _SLAB_VOXELS // max(plane, 1))
+    step = max(multiple, step // multiple * multiple)
+    return [(z, min(z + step, n_z)) for z in range(0, n_z, step)]
+
+
+def channel_quantiles(volume: Volume, channel: int, quantiles: Sequence[float]) -> np.ndarray:
+    """Quantiles (linear interpolation, as ``np.quantile``) of one channel's finite values,
+    without a copy of the channel: exact from a slab-wise histogram for 8- and 16-bit
+    integers; ``np.quantile`` for other in-memory data; a regular subsample of at most 2**22
+    voxels for other lazy data. (0, 1) when the channel has no finite value.
+
+    Parameters
+    ----------
+    volume : Volume
+    channel : int
+    quantiles : sequence of float
+        In [0, 1].
+
+    Returns
+    -------
+    (k,) float64
+    """
+    q = np.asarray(quantiles, dtype=np.float64)
+    data = volume.data
+    dt = data.stored_dtype if volume.lazy else data.dtype
+    nz, ny, nx = volume.shape
+    depth = data.block[0] if volume.lazy else 1
+
+    def slab(z0, z1):
+        if volume.lazy:
+            return data.read_raw(channel, ((z0, z1), (0, ny), (0, nx)))
+        return data[channel, z0:z1]
+
+    if np.issubdtype(dt, np.integer) and dt.itemsize <= 2:
+        lo = int(np.iinfo(dt).min)
+        counts = np.zeros(int(np.iinfo(dt).max) - lo + 1, dtype=np.int64)
+        for z0, z1 in _z_slabs(nz, ny * nx, depth):
+            flat = np.asarray(slab(z0, z1)).reshape(-1)
+            for a in range(0, flat.size, _BINCOUNT_VOXELS):  # bincount copies to int64
+                part = flat[a:a + _BINCOUNT_VOXELS]
+                counts += np.bincount((part.astype(np.int32) - lo) if lo else part,
+                                      minlength=len(counts))
+        return _histogram_quantiles(counts, q, lo)
+    if not volume.lazy:
+        ch = data[channel]
+        finite = ch[np.isfinite(ch)] if np.issubdtype(ch.dtype, np.floating) else ch
+        return np.quantile(finite, q) if finite.size else np.array([0.0, 1.0])[:len(q)]
+    every = max(1, int(np.ceil(nz * ny * nx / _SUBSAMPLE_VOXELS)))
+    parts, start = [], 0
+    for z0, z1 in _z_slabs(nz, ny * nx, depth):
+        flat = np.asarray(slab(z0, z1)).reshape(-1)
+        parts.append(flat[(-start) % every::every])
+        start += flat.size
+    sample = np.concatenate(parts)
+    if np.issubdtype(sample.dtype, np.floating):
+        sample = sample[np.isfinite(sample)]
+    return np.quantile(sample, q) if sample.size else np.array([0.0, 1.0])[:len(q)]
+
+
+def _histogram_quantiles(counts: np.ndarray, q: np.ndarray, first: int = 0) -> np.ndarray:
+    """``np.quantile(values, q)`` (method "linear") of the values whose histogram over
+    consecutive integers from ``first`` is ``counts``: the same arithmetic on the two order
+    statistics around each virtual index."""
+    cdf = np.cumsum(counts)
+    n = int(cdf[-1]) if len(cdf) else 0
+    if n == 0:
+        return np.array([0.0, 1.0])[:len(q)]
+    virtual = (n - 1) * q
+    prev = np.floor(virtual)
+    gamma = virtual - prev
+    k = prev.astype(np.int64)
+    a = (np.searchsorted(cdf, k, side="right") + first).astype(np.float64)
+    b = (np.searchsorted(cdf, np.minimum(k + 1, n - 1), side="right") + first).astype(np.float64)
+    diff = b - a
+    out = a + diff * gamma
+    return np.where(gamma >= 0.5, b - diff * (1 - gamma), out)
 
 
 def subsample(volume: Volume, factor: int | Sequence[int]) -> Volume:
