@@ -776,16 +776,23 @@ def sample_trilinear(volume: np.ndarray, coords: np.ndarray, *,
                                        prefilter=False, output=np.float32)
     flat = vol.reshape(-1) if vol.flags.c_contiguous else np.ascontiguousarray(vol).reshape(-1)
     z, y, x = coords
+    # most chunks lie inside the volume: six reductions tell (NaN makes them False), and only
+    # the others build the mask
     with np.errstate(invalid="ignore"):
-        ok = (z >= 0) & (z <= nz - 1) & (y >= 0) & (y <= ny - 1) & (x >= 0) & (x <= nx - 1)
-    all_ok = bool(ok.all())
-    if not all_ok:  # NaN coordinates would give garbage indices: park them at 0
-        z, y, x = (np.where(ok, q, 0) for q in (z, y, x))
-    # integer corner (clamped so that the +1 neighbour exists) and fractions, per axis
+        all_ok = bool(z.min() >= 0 and y.min() >= 0 and x.min() >= 0 and z.max() <= nz - 1
+                      and y.max() <= ny - 1 and x.max() <= nx - 1) if z.size else True
+        if not all_ok:
+            ok = ((z >= 0) & (z <= nz - 1) & (y >= 0) & (y <= ny - 1) & (x >= 0)
+                  & (x <= nx - 1))
+            # outside and NaN coordinates would give garbage indices: park them at 0
+            z, y, x = (np.where(ok, q, 0) for q in (z, y, x))
+    # integer corner (at most n - 2, so that the +1 neighbour exists) and fractions, per axis;
+    # the coordinates are >= 0 here
     lo = []
     frac = []
     for q, n in ((z, nz), (y, ny), (x, nx)):
-        qf = np.floor(np.clip(q, 0, n - 2))  # outside points are masked below
+        qf = np.floor(q)
+        np.minimum(qf, n - 2, out=qf)
         lo.append(qf.astype(np.int64))
         fr = q - qf
         frac.append(fr if fr.dtype == np.float32 else fr.astype(np.float32))

@@ -28,6 +28,8 @@ outside the capture range of the pattern (a stripe pattern: half its period).
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import scipy.sparse as sp
 from scipy import ndimage
@@ -41,6 +43,18 @@ from .mesh import Mesh
 _RTOL = 1e-4
 
 __all__ = ["align_to_pattern", "carry_alignment", "pattern_mismatch"]
+
+
+def _one_blas_thread():
+    """A context in which BLAS runs on one thread (threadpoolctl, when installed). The CG
+    solve's dot products are short and memory bound: on a busy machine (other workers,
+    other frames) OpenBLAS's spinning threads made the same solve 2.7x slower (5k vertices,
+    load 8 on 2 cores: 8.5 s -> 3.2 s a frame); alone, a second thread gains nothing."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl is a dependency
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 # barycentric sample points per triangle: centroid, edge midpoints, and one inner point
 # towards each corner (7 points, ~0.4 edge lengths apart)
@@ -390,7 +404,8 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
         R = sp.block_diag(blocks_r, format="csr")
         rhs = -(Jd.T @ r.ravel()) - np.concatenate(rhs_r)
         A = (P @ (H + R) @ P.T).tocsr()
-        sol = solve_spd(A, P @ rhs, block=k, rtol=_RTOL)
+        with _one_blas_thread():
+            sol = solve_spd(A, P @ rhs, block=k, rtol=_RTOL)
         step_all = P.T @ sol
         step = (Tm @ step_all[:2 * n]).reshape(n, 3)
         dfield = step_all[2 * n:].reshape(-1, 2, n) if local else None

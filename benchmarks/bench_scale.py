@@ -1,0 +1,445 @@
+"""Benchmark: how time and peak memory grow with frames, volume size, vertices and grid x layers.
+
+Each point runs in its own subprocess, so its peak memory (``ru_maxrss``, the resident set of
+that one worker) is its own. Four axes, each stage its own line in ``docs/scaling.png``:
+
+- ``frames``: the movie pipeline (``run_movie``, shrink-wrap regime, 2000-vertex egg, grid 256,
+  3 layers) on 10 / 50 / 100 synthetic frames: seconds per frame of wrap, project, and the rest
+  (preflight, assembling movie.tif / OME-Zarr, reports), and the peak RSS.
+- ``volume``: one frame of a synthetic uint16 volume from 128^3 up to 500x1000x1000 voxels,
+  written lazily (OME-Zarr chunk by chunk, 64^3 chunks; TIFF page by page), read lazily
+  (``read_volume(lazy=True)``), normalized with given limits and projected (an ellipsoid
+  filling 80 % of the volume, grid 512, 5 layers); the quantiles of the keyframe (a full read,
+  slab by slab) are timed apart.
+- ``vertices``: a sphere whose radius grows with the vertex count (edge length ~1.5 µm, a
+  real embryo's scale) carrying spots, turned by 2 degrees: wrap (``shrinkwrap``), align
+  (``align_to_pattern``) and project (grid 512, 5 layers) at 5k .. 100k vertices.
+- ``grid``: projection of the 20k-vertex midgut (bench_projection's setup) at grid 256 .. 2048
+  and 3 .. 9 layers: seconds per million (pixel x layer).
+
+Run:  .venv/bin/python benchmarks/bench_scale.py [--quick] [--axes frames,volume,...]
+      [--frames 10,50,100] [--volumes 128,256,...] [--vertices 5000,20000,100000]
+      [--out docs/scaling.png] [--json FILE]
+The data lives in a temporary folder (``--tmp``), deleted afterwards; the full run writes at
+most ~3 GB at a time (the 1 GB volume as Zarr and as TIFF). Times are wall-clock seconds on a
+shared machine: the load average is printed with every point.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+VOLUME_SIZES = {"128": (128, 128, 128), "256": (256, 256, 256), "256x512": (256, 512, 512),
+                "500x1000": (500, 1000, 1000)}
+CHUNK = 64
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _children_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+
+
+# ----------------------------------------------------------------------------- one point each
+def point_frames(n_frames: int, workers: int, tmp: Path) -> dict:
+    from tissuecarto.config import load_config
+    from tissuecarto.movie import run_movie
+    from tissuecarto.synthetic import synthetic_movie, write_synthetic_movie
+
+    t0 = time.perf_counter()
+    mv = synthetic_movie(shape="egg", deformation="moderate", n_frames=n_frames,
+                         n_vertices=2000, channels=("spots",), seed=0)
+    toml = write_synthetic_movie(tmp / "movie", movie=mv, regime="shrinkwrap", grid=256)
+    del mv
+    gen = time.perf_counter() - t0
+    cfg = load_config(toml)
+    t0 = time.perf_counter()
+    res = run_movie(cfg, workers=workers, progress=False, report=True)
+    total = time.perf_counter() - t0
+    wrap = float(sum(f["timings"]["wrap"] or 0 for f in res.frames))
+    proj = float(sum(f["timings"]["project"] or 0 for f in res.frames))
+    # per-frame timings are the workers' own seconds: with several workers they add up to
+    # more than the wall time, so the rest is taken against their share
+    rest = max(total - (wrap + proj) / max(workers, 1), 0.0)
+    return {"frames": n_frames, "workers": workers, "generate_s": gen, "total_s": total,
+            "wrap_s": wrap, "project_s": proj, "rest_s": rest}
+
+
+def _shell_chunk(shape, box) -> np.ndarray:
+    """uint16 values of a bright shell (an ellipsoid at 80 % of the volume) with texture, in a
+    box ((z0, z1), (y0, y1), (x0, x1)) of the volume: computed box by box."""
+    c = (np.asarray(shape) - 1) / 2.0
+    r = 0.8 * c
+    z, y, x = (np.arange(a, b, dtype=np.float32)[s] for (a, b), s in zip(
+        box, (np.s_[:, None, None], np.s_[None, :, None], np.s_[None, None, :])))
+    rho = np.sqrt(((z - c[0]) / r[0]) ** 2 + ((y - c[1]) / r[1]) ** 2
+                  + ((x - c[2]) / r[2]) ** 2)
+    tex = 1.0 + 0.5 * np.sin(0.3 * x) * np.cos(0.2 * y) * np.sin(0.25 * z)
+    val = 200.0 + 3000.0 * np.exp(-((rho - 1.0) * r.min() / 4.0) ** 2) * tex
+    return val.astype(np.uint16)
+
+
+def write_volume(shape, fmt: str, folder: Path) -> Path:
+    """Write the shell volume lazily: OME-Zarr chunk row by chunk row, TIFF page by page."""
+    if fmt == "zarr":
+        import zarr
+
+        path = folder / f"vol_{'x'.join(map(str, shape))}.zarr"
+        root = zarr.open_group(str(path), mode="w")
+        arr = root.create_array("0", shape=shape, chunks=(CHUNK,) * 3, dtype="uint16")
+        root.attrs["multiscales"] = [{"version": "0.4", "axes": [
+            {"name": a, "type": "space", "unit": "micrometer"} for a in "zyx"],
+            "datasets": [{"path": "0", "coordinateTransformations": [
+                {"type": "scale", "scale": [1.0, 1.0, 1.0]}]}]}]
+        for z0 in range(0, shape[0], CHUNK):  # one row of chunks at a time
+            z1 = min(z0 + CHUNK, shape[0])
+            for y0 in range(0, shape[1], CHUNK):
+                y1 = min(y0 + CHUNK, shape[1])
+                arr[z0:z1, y0:y1] = _shell_chunk(shape, ((z0, z1), (y0, y1), (0, shape[2])))
+        return path
+    import tifffile
+
+    path = folder / f"vol_{'x'.join(map(str, shape))}.tif"
+
+    def pages():
+        for z in range(shape[0]):
+            yield _shell_chunk(shape, ((z, z + 1), (0, shape[1]), (0, shape[2])))[0]
+
+    tifffile.imwrite(path, pages(), shape=shape, dtype="uint16", imagej=True,
+                     resolution=(1.0, 1.0), metadata={"axes": "ZYX", "spacing": 1.0,
+                                                      "unit": "um"})
+    return path
+
+
+def _ellipsoid_uv(shape, n_sub: int = 6):
+    from tissuecarto.synthetic import ellipsoid
+    from tissuecarto.uv import cylindrical_uv
+
+    c = (np.asarray(shape) - 1) / 2.0
+    m = ellipsoid(tuple(0.8 * c), subdivisions=n_sub)
+    m = m.replace(vertices=m.vertices + c)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return cylindrical_uv(m)
+
+
+def point_volume(path: Path, shape) -> dict:
+    from tissuecarto.io.volumes import normalize_quantiles, read_volume
+    from tissuecarto.projection import project
+
+    mesh = _ellipsoid_uv(shape)
+    rss0 = _rss_mb()
+    t0 = time.perf_counter()
+    vol = read_volume(path, lazy=True)
+    _, limits = normalize_quantiles(vol)  # the keyframe's quantiles: a full read, by slabs
+    t_quant = time.perf_counter() - t0
+    rss_q = _rss_mb()
+    t0 = time.perf_counter()
+    vol = read_volume(path, lazy=True)
+    vol, _ = normalize_quantiles(vol, limits=limits)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        proj = project(mesh, vol, offsets=(-2, -1, 0, 1, 2), grid=512)
+    t_proj = time.perf_counter() - t0
+    nb = int(np.prod([-(-s // vol.data.block[i]) for i, s in enumerate(shape)]))
+    return {"shape": list(shape), "format": path.suffix.lstrip("."), "voxels": int(np.prod(shape)),
+            "mesh_vertices": mesh.n_vertices, "quantiles_s": t_quant, "project_s": t_proj,
+            "blocks_read": proj.params.get("blocks_read", [None])[0], "blocks_total": nb,
+            "rss_start_mb": rss0, "rss_after_quantiles_mb": rss_q}
+
+
+def point_vertices(n: int) -> dict:
+    from tissuecarto.io.volumes import Volume
+    from tissuecarto.projection import project
+    from tissuecarto.stabilize import align_to_pattern
+    from tissuecarto.synthetic import Rigid, icosphere, synthetic_movie
+    from tissuecarto.uv import cylindrical_uv
+    from tissuecarto.wrapping import shrinkwrap
+
+    # radius so that n vertices give edges of ~1.5 µm; the reference 4x finer
+    radius = float(np.sqrt(n * 0.433 * 1.5 ** 2 * 2 / (4 * np.pi)))
+    sub = int(np.ceil(np.log(4 * n / 10.0) / np.log(4.0)))
+    t0 = time.perf_counter()
+    mv = synthetic_movie(shape=icosphere(radius, sub), deformation=[Rigid(
+        axis=(0, 0, 1), angle=2.0)], n_frames=2, n_vertices=n, channels=("spots",),
+        n_spots=max(150, n // 20), voxel_size=(1.0, 1.0, 1.0), seed=1)
+    gen = time.perf_counter() - t0
+    key = mv.meshes[0]
+    target = mv.reference_mesh(1)
+    vols = [Volume(v, tuple(mv.voxel_size)) for v in mv.volumes]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t0 = time.perf_counter()
+        wrapped = shrinkwrap(key, mv.meshes[1])
+        t_wrap = time.perf_counter() - t0
+        mat = mv.material_points(key.vertices, 0)
+        start = key.with_vertices(mv.positions(mat, 0))
+        t0 = time.perf_counter()
+        _, rep = align_to_pattern(start, vols[1], key, vols[0], target)
+        t_align = time.perf_counter() - t0
+        uvm = cylindrical_uv(wrapped)
+        t0 = time.perf_counter()
+        project(uvm, vols[1], offsets=(-2, -1, 0, 1, 2), grid=512)
+        t_proj = time.perf_counter() - t0
+    return {"vertices": key.n_vertices, "radius_um": radius, "volume_shape": list(
+        mv.volumes[0].shape), "generate_s": gen, "wrap_s": t_wrap, "align_s": t_align,
+        "project_s": t_proj, "align_samples": rep["samples"]}
+
+
+def point_grid(grid: int, layers: int) -> dict:
+    sys.path.insert(0, str(HERE))
+    from bench_projection import build_inputs
+
+    from tissuecarto.projection import project, rasterize_uv
+
+    mesh, vol = build_inputs()
+    offs = tuple(np.linspace(-2.0, 2.0, layers))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t0 = time.perf_counter()
+        r = rasterize_uv(mesh, grid)
+        t_r = time.perf_counter() - t0
+        times = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            project(mesh, vol, offsets=offs, grid=grid, raster=r)
+            times.append(time.perf_counter() - t0)
+    return {"grid": grid, "layers": layers, "covered": len(r.pixels), "raster_s": t_r,
+            "project_s": float(np.median(times))}
+
+
+_SAVE: dict = {}
+
+
+def _save(results: dict) -> None:
+    if _SAVE.get("json"):
+        Path(_SAVE["json"]).write_text(json.dumps(results, indent=1))
+
+
+def _run_point(args: list[str], timeout: float) -> dict | None:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--point", *args]
+    load = os.getloadavg()[0]
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
+    except subprocess.TimeoutExpired:
+        print(f"  {' '.join(args)}: timed out after {timeout:.0f} s", flush=True)
+        return None
+    line = [s for s in p.stdout.splitlines() if s.startswith("RESULT ")]
+    if p.returncode != 0 or not line:
+        print(f"  {' '.join(args)} failed: {p.stderr.strip().splitlines()[-3:]}", flush=True)
+        return None
+    res = json.loads(line[-1][7:])
+    res["load"] = round(load, 2)
+    return res
+
+
+def _point_main(argv: list[str]) -> int:
+    warnings.simplefilter("ignore")
+    kind = argv[0]
+    if kind == "frames":
+        res = point_frames(int(argv[1]), int(argv[2]), Path(argv[3]))
+    elif kind == "volume":
+        res = point_volume(Path(argv[1]), tuple(int(s) for s in argv[2].split(",")))
+    elif kind == "vertices":
+        res = point_vertices(int(argv[1]))
+    elif kind == "grid":
+        res = point_grid(int(argv[1]), int(argv[2]))
+    else:
+        raise SystemExit(f"unknown point {kind}")
+    res["peak_rss_mb"] = _rss_mb()
+    res["children_peak_rss_mb"] = _children_rss_mb()
+    print("RESULT " + json.dumps(res), flush=True)
+    return 0
+
+
+# ----------------------------------------------------------------------------- plot
+def plot(results: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 4, figsize=(17, 7.5))
+    # frames
+    fr = results.get("frames", [])
+    ax, axm = axes[0, 0], axes[1, 0]
+    if fr:
+        n = [r["frames"] for r in fr]
+        for key, lab in (("wrap_s", "wrap"), ("project_s", "project"),
+                         ("rest_s", "assemble + rest")):
+            ax.plot(n, [r[key] / r["frames"] for r in fr], "o-", label=lab)
+        axm.plot(n, [r["peak_rss_mb"] for r in fr], "o-", label="main process")
+        if any(r["children_peak_rss_mb"] > 0 for r in fr):
+            axm.plot(n, [r["children_peak_rss_mb"] for r in fr], "s--", label="largest worker")
+    ax.set(title="movie: s per frame vs frames", xlabel="frames", ylabel="s / frame")
+    axm.set(title="movie: peak RSS vs frames", xlabel="frames", ylabel="MB")
+    # volume
+    vo = results.get("volume", [])
+    ax, axm = axes[0, 1], axes[1, 1]
+    for fmt, mk in (("zarr", "o-"), ("tif", "s--")):
+        rs = [r for r in vo if r["format"] == fmt]
+        if not rs:
+            continue
+        gv = [r["voxels"] * 2 / 2**30 for r in rs]
+        ax.plot(gv, [r["project_s"] for r in rs], mk, label=f"project ({fmt})")
+        ax.plot(gv, [r["quantiles_s"] for r in rs], mk, alpha=0.5, label=f"quantiles ({fmt})")
+        axm.plot(gv, [r["peak_rss_mb"] for r in rs], mk, label=f"peak RSS ({fmt})")
+    if vo:
+        gv = sorted({r["voxels"] * 2 / 2**30 for r in vo})
+        axm.plot(gv, [g * 1024 for g in gv], ":", color="grey", label="uint16 volume")
+    ax.set(title="one frame: s vs volume size", xlabel="GB (uint16)", ylabel="s",
+           xscale="log", yscale="log")
+    axm.set(title="one frame: peak RSS vs volume", xlabel="GB (uint16)", ylabel="MB",
+            xscale="log", yscale="log")
+    # vertices
+    ve = results.get("vertices", [])
+    ax, axm = axes[0, 2], axes[1, 2]
+    if ve:
+        n = [r["vertices"] for r in ve]
+        for key in ("wrap_s", "align_s", "project_s"):
+            ax.plot(n, [r[key] for r in ve], "o-", label=key[:-2])
+        nn = np.array(n, dtype=float)
+        ref = ve[0]["align_s"] * nn * np.log(nn) / (nn[0] * np.log(nn[0]))
+        ax.plot(nn, ref, ":", color="grey", label="n log n (align)")
+        axm.plot(n, [r["peak_rss_mb"] for r in ve], "o-", label="peak RSS")
+    ax.set(title="s vs vertices", xlabel="vertices", ylabel="s", xscale="log", yscale="log")
+    axm.set(title="peak RSS vs vertices", xlabel="vertices", ylabel="MB", xscale="log")
+    # grid
+    gr = results.get("grid", [])
+    ax, axm = axes[0, 3], axes[1, 3]
+    for layers in sorted({r["layers"] for r in gr}):
+        rs = [r for r in gr if r["layers"] == layers]
+        ax.plot([r["covered"] * layers / 1e6 for r in rs], [r["project_s"] for r in rs], "o-",
+                label=f"project, {layers} layers")
+        axm.plot([r["grid"] for r in rs], [r["peak_rss_mb"] for r in rs], "o-",
+                 label=f"{layers} layers")
+    if gr:
+        ax.plot([r["covered"] / 1e6 for r in gr if r["layers"] == gr[0]["layers"]],
+                [r["raster_s"] for r in gr if r["layers"] == gr[0]["layers"]], "k:",
+                label="rasterize (x-axis: pixels)")
+    ax.set(title="projection: s vs pixels x layers", xlabel="million samples", ylabel="s",
+           xscale="log", yscale="log")
+    axm.set(title="projection: peak RSS vs grid", xlabel="grid", ylabel="MB", xscale="log")
+    for a in axes.ravel():
+        if a.lines:
+            a.legend(fontsize=7)
+        a.grid(alpha=0.3)
+    loads = [r.get("load", 0) for v in results.values() for r in v]
+    fig.suptitle(f"tissuecarto scaling (wall s on 2 shared cores, load average "
+                 f"{min(loads, default=0):.1f}-{max(loads, default=0):.1f})")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    print(f"wrote {out}")
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "--point":
+        return _point_main(argv[1:])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
+    ap.add_argument("--axes", default="frames,volume,vertices,grid")
+    ap.add_argument("--frames", default=None, help="e.g. 10,50,100")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--volumes", default=None, help=f"from {','.join(VOLUME_SIZES)}")
+    ap.add_argument("--formats", default="zarr,tif")
+    ap.add_argument("--vertices", default=None, help="e.g. 5000,20000,100000")
+    ap.add_argument("--grids", default=None, help="e.g. 256,512,1024,2048")
+    ap.add_argument("--layers", default="3,5,9")
+    ap.add_argument("--timeout", type=float, default=1800)
+    ap.add_argument("--tmp", default=None, help="folder for the data (default: a temp dir)")
+    ap.add_argument("--out", default=str(HERE.parent / "docs" / "scaling.png"))
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    q = args.quick
+    frames = [int(s) for s in (args.frames or ("5,10,20" if q else "10,50,100")).split(",")]
+    volumes = (args.volumes or ("128,256" if q else ",".join(VOLUME_SIZES))).split(",")
+    verts = [int(s) for s in (args.vertices or ("5000,10000" if q else
+                                                "5000,20000,50000,100000")).split(",")]
+    grids = [int(s) for s in (args.grids or ("256,512" if q else "256,512,1024,2048")).split(",")]
+    layers = [int(s) for s in args.layers.split(",")]
+    axes = args.axes.split(",")
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; "
+          f"disk free {shutil.disk_usage(tempfile.gettempdir()).free / 2**30:.0f} GB")
+    tmp = Path(tempfile.mkdtemp(prefix="tc-scale-", dir=args.tmp))
+    results: dict = {a: [] for a in axes}
+    _SAVE["json"] = args.json
+    try:
+        if "frames" in axes:
+            for n in frames:
+                d = tmp / f"frames{n}"
+                d.mkdir()
+                r = _run_point(["frames", str(n), str(args.workers), str(d)], args.timeout)
+                shutil.rmtree(d, ignore_errors=True)
+                if r:
+                    results["frames"].append(r)
+                    _save(results)
+                    print(f"frames {n} (workers {r['workers']}): per frame wrap "
+                          f"{r['wrap_s'] / n:.3f} s, project {r['project_s'] / n:.3f} s, rest "
+                          f"{r['rest_s'] / n:.3f} s; total {r['total_s']:.1f} s, peak RSS "
+                          f"{r['peak_rss_mb']:.0f} MB, workers' peak "
+                          f"{r['children_peak_rss_mb']:.0f} MB (load {r['load']})", flush=True)
+        if "grid" in axes:
+            for g in grids:
+                for L in layers:
+                    r = _run_point(["grid", str(g), str(L)], args.timeout)
+                    if r:
+                        results["grid"].append(r)
+                        _save(results)
+                        print(f"grid {g} x {L} layers: project {r['project_s']:.3f} s "
+                              f"({r['project_s'] / (r['covered'] * L) * 1e9:.1f} ns a sample), "
+                              f"rasterize {r['raster_s']:.3f} s, peak RSS "
+                              f"{r['peak_rss_mb']:.0f} MB (load {r['load']})", flush=True)
+        if "vertices" in axes:
+            for n in verts:
+                r = _run_point(["vertices", str(n)], args.timeout)
+                if r:
+                    results["vertices"].append(r)
+                    _save(results)
+                    print(f"vertices {r['vertices']}: wrap {r['wrap_s']:.2f} s, align "
+                          f"{r['align_s']:.2f} s, project {r['project_s']:.2f} s, peak RSS "
+                          f"{r['peak_rss_mb']:.0f} MB, volume {r['volume_shape']} (load "
+                          f"{r['load']})", flush=True)
+        if "volume" in axes:
+            for name in volumes:
+                shape = VOLUME_SIZES[name]
+                for fmt in args.formats.split(","):
+                    path = write_volume(shape, fmt, tmp)
+                    r = _run_point(["volume", str(path), ",".join(map(str, shape))],
+                                   args.timeout)
+                    shutil.rmtree(path, ignore_errors=True) if path.is_dir() else path.unlink()
+                    if r:
+                        results["volume"].append(r)
+                        _save(results)
+                        print(f"volume {shape} {fmt}: quantiles {r['quantiles_s']:.2f} s, "
+                              f"project {r['project_s']:.2f} s, blocks read "
+                              f"{r['blocks_read']}/{r['blocks_total']}, peak RSS "
+                              f"{r['peak_rss_mb']:.0f} MB (uint16 volume "
+                              f"{r['voxels'] * 2 / 2**20:.0f} MB; load {r['load']})",
+                              flush=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    plot(results, Path(args.out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
