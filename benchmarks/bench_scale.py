@@ -14,6 +14,9 @@ that one worker) is its own. Four axes, each stage its own line in ``docs/scalin
 - ``vertices``: a sphere whose radius grows with the vertex count (edge length ~1.5 µm, a
   real embryo's scale) carrying spots, turned by 2 degrees: wrap (``shrinkwrap``), align
   (``align_to_pattern``) and project (grid 512, 5 layers) at 5k .. 100k vertices.
+- ``dask`` (asked for by name): the overhead per task of 2 local processes and of a dask
+  ``LocalCluster`` of 2 workers (no-op tasks, and tasks returning 0.8 MB), and a Moebius movie
+  (independent frames) run with ``--workers 1`` against the cluster.
 - ``grid``: projection of the 20k-vertex midgut (bench_projection's setup) at grid 256 .. 2048
   and 3 .. 9 layers: seconds per million (pixel x layer).
 
@@ -231,6 +234,60 @@ def _save(results: dict) -> None:
         Path(_SAVE["json"]).write_text(json.dumps(results, indent=1))
 
 
+def _noop(x):
+    return x
+
+
+def point_dask(n_frames: int, tmp: Path) -> dict:
+    """Per-task overhead and the movie's speed-up: serial against 2 local processes and
+    against a dask LocalCluster of 2 single-threaded workers."""
+    from distributed import Client, LocalCluster
+
+    from tissuecarto.config import load_config
+    from tissuecarto.movie import run_movie
+    from tissuecarto.parallel import DaskExecutor, ProcessExecutor, SerialExecutor
+    from tissuecarto.synthetic import synthetic_movie, write_synthetic_movie
+
+    out: dict = {"frames": n_frames}
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                           dashboard_address=None)
+    client = Client(cluster)
+    try:
+        payload = np.zeros((3, 256, 256), np.float32)  # ~0.8 MB back, like a small projection
+        for name, ex in (("serial", SerialExecutor()), ("processes2", ProcessExecutor(2)),
+                         ("dask2", DaskExecutor(client))):
+            for what, arg in (("noop", 0), ("0.8MB", payload)):
+                list(ex.run(_noop, [(arg,)] * 4))  # warm the workers
+                t0 = time.perf_counter()
+                list(ex.run(_noop, [(arg,)] * 100))
+                out[f"{name}_{what}_ms_per_task"] = (time.perf_counter() - t0) * 10.0
+            if name == "processes2":
+                ex.close()
+        mv = synthetic_movie(shape="egg", deformation="moderate", n_frames=n_frames,
+                             n_vertices=3000, channels=("spots",), seed=0)
+        for name, kw in (("serial", {"workers": 1}), ("dask2", {"scheduler": client})):
+            toml = write_synthetic_movie(tmp / name, movie=mv, regime="moebius", grid=512)
+            cfg = load_config(toml)
+            marks: list[float] = []
+
+            def mark(_msg, marks=marks):
+                marks.append(time.perf_counter())
+
+            t0 = time.perf_counter()
+            res = run_movie(cfg, progress=False, report=True, log=mark, **kw)
+            total = time.perf_counter() - t0
+            assemble = total - ((marks[-1] - t0) if marks else total)
+            out[name] = {"total_s": total, "assemble_s": assemble,
+                         "wrap_project_s": total - assemble,
+                         "wrap_sum_s": float(sum(f["timings"]["wrap"] or 0 for f in res.frames)),
+                         "project_sum_s": float(sum(f["timings"]["project"] or 0
+                                                    for f in res.frames))}
+    finally:
+        client.close()
+        cluster.close()
+    return out
+
+
 def _run_point(args: list[str], timeout: float) -> dict | None:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--point", *args]
     load = os.getloadavg()[0]
@@ -259,6 +316,8 @@ def _point_main(argv: list[str]) -> int:
         res = point_vertices(int(argv[1]))
     elif kind == "grid":
         res = point_grid(int(argv[1]), int(argv[2]))
+    elif kind == "dask":
+        res = point_dask(int(argv[1]), Path(argv[2]))
     else:
         raise SystemExit(f"unknown point {kind}")
     res["peak_rss_mb"] = _rss_mb()
@@ -339,7 +398,7 @@ def plot(results: dict, out: Path) -> None:
         if a.lines:
             a.legend(fontsize=7)
         a.grid(alpha=0.3)
-    loads = [r.get("load", 0) for v in results.values() for r in v]
+    loads = [r.get("load", 0) for k, v in results.items() if k != "dask" for r in v]
     fig.suptitle(f"tissuecarto scaling (wall s on 2 shared cores, load average "
                  f"{min(loads, default=0):.1f}-{max(loads, default=0):.1f})")
     fig.tight_layout()
@@ -354,7 +413,9 @@ def main(argv=None) -> int:
         return _point_main(argv[1:])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
-    ap.add_argument("--axes", default="frames,volume,vertices,grid")
+    ap.add_argument("--axes", default="frames,volume,vertices,grid",
+                    help="any of frames, volume, vertices, grid, dask (LocalCluster of 2 "
+                         "workers against --workers 1 on the first --frames count)")
     ap.add_argument("--frames", default=None, help="e.g. 10,50,100")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--volumes", default=None, help=f"from {','.join(VOLUME_SIZES)}")
@@ -433,6 +494,21 @@ def main(argv=None) -> int:
                               f"{r['peak_rss_mb']:.0f} MB (uint16 volume "
                               f"{r['voxels'] * 2 / 2**20:.0f} MB; load {r['load']})",
                               flush=True)
+        if "dask" in axes:
+            d = tmp / "dask"
+            d.mkdir()
+            r = _run_point(["dask", str(frames[0]), str(d)], args.timeout)
+            if r:
+                results["dask"].append(r)
+                _save(results)
+                for k, v in r.items():
+                    print(f"dask {k}: {v}", flush=True)
+                sr, dr = r["serial"], r["dask2"]
+                print(f"dask LocalCluster(2) vs --workers 1, {r['frames']} frames: total "
+                      f"{sr['total_s'] / dr['total_s']:.2f}x, wrap + project "
+                      f"{sr['wrap_project_s'] / dr['wrap_project_s']:.2f}x, assemble "
+                      f"{sr['assemble_s'] / max(dr['assemble_s'], 1e-9):.2f}x (load "
+                      f"{r['load']})", flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if args.json:
