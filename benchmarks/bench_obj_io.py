@@ -5,7 +5,7 @@ faces; the embedded 5k-vertex copy when ../shared is absent) gets a cylindrical 
 seam (``tissuecarto.uv.cylindrical_uv``) and is written with ``write_mesh`` (shortest digits
 that read back bit-exactly). Prints the median wall-clock and CPU time of ``read_mesh`` and
 ``write_mesh`` over repeats, for the file with UVs and for the original file without UVs, the
-targets (read <= 0.05 s, write <= 0.1 s), and, when the reference venv (/work/refvenv with
+targets (read <= 0.05 s, write <= 0.1 s), and, when the reference venv ($TISSUECARTO_REFVENV, /work/refvenv or /work/wt/ref-venv, with
 blender-tissue-cartography 0.0.5) exists, the reference's ``ObjMesh.read_obj`` on the same
 files and the ratios. The machine is shared: the load average is printed; compare runs made
 at low load.
@@ -31,7 +31,12 @@ from tissuecarto.datasets import midgut_mesh
 from tissuecarto.uv import cylindrical_uv
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "midgut" / "mesh_01.obj"
-REFVENV = Path("/work/refvenv/bin/python")
+# the reference library's own venv (numpy<2, scipy<1.15, blender-tissue-cartography 0.0.5):
+# $TISSUECARTO_REFVENV, else the first of these that exists
+REFVENV = next((p for p in [Path(os.environ.get("TISSUECARTO_REFVENV", "/nonexistent")) / "bin"
+                            / "python", Path("/work/refvenv/bin/python"),
+                            Path("/work/wt/ref-venv/bin/python")] if p.is_file()),
+               Path("/work/refvenv/bin/python"))
 
 REF_SCRIPT = r"""
 import sys, time, statistics

@@ -5,7 +5,7 @@ embedded 5k-vertex copy when ../shared is absent) with a cylindrical UV map, sca
 fills a 500-voxel-long float32 volume of (z, y, x) = (300, 500, 300) voxels of 1 µm.
 Prints the median wall time of ``project`` (and of its rasterization part) over repeats, the
 peak memory measured by tracemalloc against the budget "volume + 4x the output arrays", and,
-when the reference venv (/work/refvenv with blender-tissue-cartography) exists, the time of the
+when the reference venv ($TISSUECARTO_REFVENV, /work/refvenv or /work/wt/ref-venv, with blender-tissue-cartography) exists, the time of the
 reference's ``create_cartographic_projections`` on the same mesh and volume, and the ratio.
 
 Run:  .venv/bin/python benchmarks/bench_projection.py [--repeats 5] [--no-reference]
@@ -33,7 +33,12 @@ from tissuecarto.projection import FlippedUVWarning, project, rasterize_uv
 from tissuecarto.uv import cylindrical_uv
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "midgut" / "mesh_01.obj"
-REFVENV = Path("/work/refvenv/bin/python")
+# the reference library's own venv (numpy<2, scipy<1.15, blender-tissue-cartography 0.0.5):
+# $TISSUECARTO_REFVENV, else the first of these that exists
+REFVENV = next((p for p in [Path(os.environ.get("TISSUECARTO_REFVENV", "/nonexistent")) / "bin"
+                            / "python", Path("/work/refvenv/bin/python"),
+                            Path("/work/wt/ref-venv/bin/python")] if p.is_file()),
+               Path("/work/refvenv/bin/python"))
 SHAPE = (300, 500, 300)
 OFFSETS = (-2.0, -1.0, 0.0, 1.0, 2.0)
 GRID = 1024
