@@ -1,0 +1,5 @@
+"""Blender add-on (placeholder)."""
+def register():
+    pass
+def unregister():
+    pass

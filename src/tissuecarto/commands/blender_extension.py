@@ -1,0 +1,47 @@
+"""``tissuecarto blender-extension --out DIR``: write the Blender (>= 4.2) extension zip."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+
+def register(subparsers) -> None:
+    from ..blender.extension import PLATFORMS
+
+    p = subparsers.add_parser(
+        "blender-extension",
+        help="write the Blender extension zip (add-on + tissuecarto and dependency wheels)",
+        description="Write tissuecarto-VERSION-PLATFORM.zip into DIR: a Blender >= 4.2 "
+                    "extension (blender_manifest.toml, the Tissue Cartography add-on, wheels of "
+                    "tissuecarto and its dependencies for Blender's Python 3.11, resolved "
+                    "against Blender's bundled numpy 1.26, which is not shipped). Install it "
+                    "with Preferences > Get Extensions > Install from Disk. Downloads the "
+                    "wheels with pip.",
+    )
+    p.add_argument("--out", metavar="DIR", default=".", help="output folder (default: .)")
+    p.add_argument("--platform", choices=list(PLATFORMS), default="linux-x64",
+                   help="Blender platform of the dependency wheels (default: %(default)s)")
+    p.add_argument("--wheels", metavar="DIR",
+                   help="download the dependency wheels into DIR and reuse those already there "
+                        "(default: a temporary folder)")
+    p.add_argument("--with-remesh", action="store_true",
+                   help="also ship pymeshlab (isotropic remeshing of segmentation meshes)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no summary line")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import zipfile
+
+    from ..blender.extension import build_extension
+
+    t0 = time.perf_counter()
+    out = build_extension(args.out, platform=args.platform, wheel_dir=args.wheels,
+                          extra_requirements=["pymeshlab>=2023.12"] if args.with_remesh else ())
+    if not args.quiet:
+        with zipfile.ZipFile(out) as z:
+            n = sum(1 for name in z.namelist() if name.endswith(".whl"))
+        print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, {n} wheels, {args.platform}) in "
+              f"{time.perf_counter() - t0:.0f} s")
+    return 0
