@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import base64
 import hashlib
-import importlib.metadata as metadata
 import os
 import re
 import subprocess
@@ -28,6 +27,7 @@ import sys
 import tempfile
 import zipfile
 from collections.abc import Sequence
+from importlib import metadata
 from pathlib import Path
 
 from ..errors import ConfigError, TissuecartoError
@@ -244,7 +244,7 @@ def download_wheels(requirements: Sequence[str], platform: str, dest: str | os.P
 
 
 def _pip(cmd: list[str], what: str) -> None:
-    r = subprocess.run(cmd, capture_output=True, text=True)
+    r = subprocess.run(cmd, check=False, capture_output=True, text=True)
     if r.returncode != 0:
         lines = [ln for ln in (r.stderr + r.stdout).splitlines()
                  if ln.strip() and "is ignored: it is neither" not in ln]

@@ -1,0 +1,165 @@
+"""Reading a ``movie run`` folder for Blender, and its projections as an image sequence; no bpy.
+
+Blender cannot read the runs' float32 multi-page ImageJ TIFFs as image sequences, so
+:func:`write_frame_images` writes one 16-bit greyscale PNG per frame of a chosen layer and
+channel (``blender/layer{k}_channel{c}/frame_{t:04d}.png`` inside the run folder), scaled with
+one intensity range for the whole movie.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TissuecartoError
+from ..mesh import Mesh
+
+__all__ = ["RunFrames", "frame_image_path", "read_run", "write_frame_images"]
+
+_FRAME = re.compile(r"^frame_(\d+)\.obj$")
+
+
+@dataclass(frozen=True)
+class RunFrames:
+    """The wrapped surfaces of a run folder.
+
+    Attributes
+    ----------
+    path : Path
+    times : list of int
+        Frame time indices, increasing (those with a wrapped mesh).
+    meshes : list of Mesh
+        The wrapped mesh of each frame, µm.
+    info : dict
+        run.json's content.
+    """
+
+    path: Path
+    times: list[int]
+    meshes: list[Mesh]
+    info: dict = field(default_factory=dict)
+
+    @property
+    def same_connectivity(self) -> bool:
+        """True when every frame has the first frame's vertex count and faces."""
+        f0 = self.meshes[0]
+        return all(m.n_vertices == f0.n_vertices and np.array_equal(m.faces, f0.faces)
+                   for m in self.meshes[1:])
+
+
+def _runfolder_class():
+    try:
+        from ..io.runfolder import RunFolder
+    except ImportError:
+        return None
+    return RunFolder
+
+
+def read_run(directory: str | os.PathLike) -> RunFrames:
+    """The wrapped meshes of a run folder (through :class:`tissuecarto.io.runfolder.RunFolder`
+    where the library has it).
+
+    Raises
+    ------
+    TissuecartoError
+        When the folder has no run.json or no wrapped meshes.
+    """
+    from ..io import read_mesh
+
+    path = Path(directory)
+    rf_cls = _runfolder_class()
+    if rf_cls is not None:
+        rf = rf_cls(path)
+        info = rf.read_run_info()
+        times = [t for t in rf.times() if rf.wrap_mesh_path(t).is_file()]
+        meshes = [rf.read_wrap(t)[0] for t in times]
+    else:
+        run_json = path / "run.json"
+        if not run_json.is_file():
+            raise TissuecartoError(f"{path}: not a movie run folder (no run.json)")
+        try:
+            info = json.loads(run_json.read_text())
+        except json.JSONDecodeError as exc:
+            raise TissuecartoError(f"{run_json}: not valid JSON ({exc})") from None
+        found = sorted((int(m.group(1)), p) for p in (path / "meshes").glob("frame_*.obj")
+                       if (m := _FRAME.match(p.name)))
+        times = [t for t, _ in found]
+        meshes = [read_mesh(p) for _, p in found]
+    if not times:
+        raise TissuecartoError(f"{path}: the run has no wrapped meshes (meshes/frame_*.obj)")
+    return RunFrames(path=path, times=times, meshes=meshes, info=info)
+
+
+def _projection_path(run: Path, t: int) -> Path:
+    rf_cls = _runfolder_class()
+    if rf_cls is not None:
+        return rf_cls(run).projection_paths(t)["projection"]
+    return run / "projections" / f"frame_{t:04d}.tif"
+
+
+def _read_projection(run: Path, t: int) -> np.ndarray:
+    """(layers, channels, y, x) float32 projection of frame ``t``."""
+    rf_cls = _runfolder_class()
+    if rf_cls is not None:
+        return np.asarray(rf_cls(run).read_projection(t), dtype=np.float32)
+    import tifffile
+
+    arr = np.asarray(tifffile.imread(_projection_path(run, t)), dtype=np.float32)
+    while arr.ndim < 4:  # ImageJ drops singleton layer/channel axes
+        arr = arr[None]
+    return arr
+
+
+def frame_image_path(run: str | os.PathLike, t: int, layer: int, channel: int) -> Path:
+    """Where :func:`write_frame_images` puts frame ``t`` of ``layer`` and ``channel``."""
+    return Path(run) / "blender" / f"layer{layer}_channel{channel}" / f"frame_{t:04d}.png"
+
+
+def write_frame_images(run: str | os.PathLike, times: list[int], *, layer: int = 0,
+                       channel: int = 0) -> tuple[list[Path], tuple[float, float]]:
+    """Write one 16-bit PNG per frame of a run's projections (one layer and channel).
+
+    Intensities map linearly from the movie's (min, max) over finite pixels to 0..65535; pixels
+    outside the layout (NaN) are 0. Frames without a projection are skipped.
+
+    Returns
+    -------
+    paths : list of Path
+        The PNGs written, in time order.
+    limits : (float, float)
+        The intensity range mapped to 0..1.
+    """
+    from PIL import Image
+
+    from ..io.atomic import atomic_path
+
+    run = Path(run)
+    frames = {}
+    for t in times:
+        if not _projection_path(run, t).is_file():
+            continue
+        arr = _read_projection(run, t)
+        if not (0 <= layer < arr.shape[0] and 0 <= channel < arr.shape[1]):
+            raise TissuecartoError(f"{_projection_path(run, t)}: no layer {layer} / channel "
+                                   f"{channel} (shape layers x channels = {arr.shape[:2]})")
+        frames[t] = arr[layer, channel]
+    if not frames:
+        raise TissuecartoError(f"{run}: the run has no projections (projections/frame_*.tif)")
+    finite = [f[np.isfinite(f)] for f in frames.values()]
+    lo = float(min((v.min() for v in finite if v.size), default=0.0))
+    hi = float(max((v.max() for v in finite if v.size), default=1.0))
+    scale = 65535.0 / (hi - lo) if hi > lo else 0.0
+    paths = []
+    for t, img in frames.items():
+        q = np.where(np.isfinite(img), np.clip((img - lo) * scale, 0, 65535), 0)
+        out = frame_image_path(run, t, layer, channel)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(out) as tmp:
+            Image.fromarray(np.rint(q).astype(np.uint16)).save(tmp, format="PNG")
+        paths.append(out)
+    return paths, (lo, hi)
