@@ -165,24 +165,46 @@ def read_tiff_layers(path: str | os.PathLike) -> list[LayerData]:
 
 
 def _read_movie_tiff(path: Path) -> tuple[np.ndarray, dict]:
-    """movie.tif (T, Z, C, Y, X) -> (T, C, Z, Y, X) float32 and calibration."""
+    """movie.tif (T, Z, C, Y, X) -> (T, C, Z, Y, X) float32 true values and calibration (from
+    the ImageJ metadata, or the run folder's movie.json for a BigTIFF OME-TIFF)."""
     import tifffile
 
-    with tifffile.TiffFile(path) as tf:
-        series = tf.series[0]
-        axes = series.axes.upper()
-        data = series.asarray()
-        from ._runfolder import _imagej_scale
+    from ..io.outputs import decode_uint16, read_imagej_values
+    from ..io.runfolder import RunFolder
+    from ._runfolder import _imagej_scale
 
+    with tifffile.TiffFile(path) as tf:
         scale, unit = _imagej_scale(tf)
+        imagej = tf.is_imagej
+    movie = RunFolder(path.parent).movie_info() if path.name == "movie.tif" else None
+    offsets = None
+    if imagej or movie is None:
+        data, axes, ij = read_imagej_values(path)
+        try:
+            offsets = json.loads(ij.get("Info", "{}")).get("normal_offsets_um")
+        except (json.JSONDecodeError, AttributeError):
+            offsets = None
+    else:  # the BigTIFF OME-TIFF: value calibration and offsets in movie.json
+        with tifffile.TiffFile(path) as tf:
+            axes, data = tf.series[0].axes.upper(), tf.series[0].asarray()
+        cal = movie.get("value_calibration")
+        if cal and data.dtype == np.uint16:
+            data = decode_uint16(data, cal["offset"], cal["scale"], cal.get("nan_code", 0))
+        offsets = movie.get("normal_offsets_um")
+        if offsets and len(offsets) > 1:
+            scale[0] = float(np.diff(offsets).mean())
+        if movie.get("pixel_size_um_yx"):
+            scale[1:] = movie["pixel_size_um_yx"]
+    data = data.astype(np.float32, copy=False)
     for a in "CZ":
         if a not in axes:
             data = np.expand_dims(data, 1)
             axes = axes[0] + a + axes[1:]
     if sorted(axes) != sorted("TCZYX"):
         raise RunFolderError(f"{path}: cannot read axes {axes!r} as T, Z, C, Y, X")
-    data = np.transpose(data, [axes.index(a) for a in "TCZYX"]).astype(np.float32, copy=False)
-    return data, {"scale": scale, "unit": unit, "offsets": None, "axes": axes}
+    data = np.transpose(data, [axes.index(a) for a in "TCZYX"])
+    offsets = None if offsets is None else np.asarray(offsets, dtype=np.float64)
+    return data, {"scale": scale, "unit": unit, "offsets": offsets, "axes": axes}
 
 
 def _json_safe(meta: dict) -> dict:
