@@ -58,10 +58,11 @@ class MovieJob:
 
     def done_count(self) -> int:
         """Frames wrapped plus frames projected so far (out of ``2 * n_frames``)."""
-        wraps = sum(1 for t in self.config.times
-                    if (self.output / "meshes" / f"frame_{t:04d}.json").is_file())
-        projs = sum(1 for t in self.config.times
-                    if (self.output / "projections" / f"frame_{t:04d}.json").is_file())
+        from ..io.runfolder import RunFolder
+
+        rf = RunFolder(self.output)
+        wraps = sum(1 for t in self.config.times if rf.wrap_sidecar_path(t).is_file())
+        projs = sum(1 for t in self.config.times if rf.projection_paths(t)["json"].is_file())
         return wraps + projs
 
     @property
@@ -95,6 +96,10 @@ class MovieJob:
         """Wait for the child and return its exit code."""
         assert self._proc is not None, "start() first"
         return self._proc.wait(timeout)
+
+    def close(self) -> None:
+        """Release the log file (after the child ended)."""
+        self._log.close()
 
     def cancel(self, timeout: float = 30.0) -> None:
         """Interrupt the run (Ctrl-C in the child), wait for it, kill it if it hangs."""

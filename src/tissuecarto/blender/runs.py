@@ -8,21 +8,17 @@ one intensity range for the whole movie.
 
 from __future__ import annotations
 
-import json
 import os
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import TissuecartoError
+from ..io.runfolder import RunFolder
 from ..mesh import Mesh
 
 __all__ = ["RunFrames", "frame_image_path", "read_run", "write_frame_images"]
-
-_FRAME = re.compile(r"^frame_(\d+)\.obj$")
-
 
 @dataclass(frozen=True)
 class RunFrames:
@@ -52,67 +48,22 @@ class RunFrames:
                    for m in self.meshes[1:])
 
 
-def _runfolder_class():
-    try:
-        from ..io.runfolder import RunFolder
-    except ImportError:
-        return None
-    return RunFolder
-
-
 def read_run(directory: str | os.PathLike) -> RunFrames:
-    """The wrapped meshes of a run folder (through :class:`tissuecarto.io.runfolder.RunFolder`
-    where the library has it).
+    """The wrapped meshes of a run folder, read through
+    :class:`tissuecarto.io.runfolder.RunFolder`.
 
     Raises
     ------
     TissuecartoError
-        When the folder has no run.json or no wrapped meshes.
+        When the folder has no (readable) run.json or no wrapped meshes.
     """
-    from ..io import read_mesh
-
-    path = Path(directory)
-    rf_cls = _runfolder_class()
-    if rf_cls is not None:
-        rf = rf_cls(path)
-        info = rf.read_run_info()
-        times = [t for t in rf.times() if rf.wrap_mesh_path(t).is_file()]
-        meshes = [rf.read_wrap(t)[0] for t in times]
-    else:
-        run_json = path / "run.json"
-        if not run_json.is_file():
-            raise TissuecartoError(f"{path}: not a movie run folder (no run.json)")
-        try:
-            info = json.loads(run_json.read_text())
-        except json.JSONDecodeError as exc:
-            raise TissuecartoError(f"{run_json}: not valid JSON ({exc})") from None
-        found = sorted((int(m.group(1)), p) for p in (path / "meshes").glob("frame_*.obj")
-                       if (m := _FRAME.match(p.name)))
-        times = [t for t, _ in found]
-        meshes = [read_mesh(p) for _, p in found]
+    rf = RunFolder(directory)
+    info = rf.read_run_info()
+    times = [t for t in rf.times() if rf.wrap_mesh_path(t).is_file()]
     if not times:
-        raise TissuecartoError(f"{path}: the run has no wrapped meshes (meshes/frame_*.obj)")
-    return RunFrames(path=path, times=times, meshes=meshes, info=info)
-
-
-def _projection_path(run: Path, t: int) -> Path:
-    rf_cls = _runfolder_class()
-    if rf_cls is not None:
-        return rf_cls(run).projection_paths(t)["projection"]
-    return run / "projections" / f"frame_{t:04d}.tif"
-
-
-def _read_projection(run: Path, t: int) -> np.ndarray:
-    """(layers, channels, y, x) float32 projection of frame ``t``."""
-    rf_cls = _runfolder_class()
-    if rf_cls is not None:
-        return np.asarray(rf_cls(run).read_projection(t), dtype=np.float32)
-    import tifffile
-
-    arr = np.asarray(tifffile.imread(_projection_path(run, t)), dtype=np.float32)
-    while arr.ndim < 4:  # ImageJ drops singleton layer/channel axes
-        arr = arr[None]
-    return arr
+        raise TissuecartoError(f"{rf.path}: the run has no wrapped meshes (meshes/frame_*.obj)")
+    meshes = [rf.read_wrap(t)[0] for t in times]
+    return RunFrames(path=rf.path, times=times, meshes=meshes, info=info)
 
 
 def frame_image_path(run: str | os.PathLike, t: int, layer: int, channel: int) -> Path:
@@ -139,14 +90,16 @@ def write_frame_images(run: str | os.PathLike, times: list[int], *, layer: int =
     from ..io.atomic import atomic_path
 
     run = Path(run)
+    rf = RunFolder(run)
     frames = {}
     for t in times:
-        if not _projection_path(run, t).is_file():
+        path = rf.projection_paths(t)["projection"]
+        if not path.is_file():
             continue
-        arr = _read_projection(run, t)
+        arr = rf.read_projection(t)  # (layers, channels, y, x)
         if not (0 <= layer < arr.shape[0] and 0 <= channel < arr.shape[1]):
-            raise TissuecartoError(f"{_projection_path(run, t)}: no layer {layer} / channel "
-                                   f"{channel} (shape layers x channels = {arr.shape[:2]})")
+            raise TissuecartoError(f"{path}: no layer {layer} / channel {channel} (layers x "
+                                   f"channels = {arr.shape[0]} x {arr.shape[1]})")
         frames[t] = arr[layer, channel]
     if not frames:
         raise TissuecartoError(f"{run}: the run has no projections (projections/frame_*.tif)")

@@ -163,9 +163,11 @@ class TISSUECARTO_OT_movie_run(_FileOperator, bpy.types.Operator):
     def _finish(self, context, job, rc):
         s = _settings(context)
         s.movie_progress = job.progress
+        last = job.last_line()
+        job.close()
         if rc != 0:
-            s.movie_status = f"failed: {job.last_line()}"
-            raise AddonError(f"the movie run failed (exit {rc}): {job.last_line()}")
+            s.movie_status = f"failed: {last}"
+            raise AddonError(f"the movie run failed (exit {rc}): {last}")
         s.movie_status = "done"
         s.run_dir = str(job.output)
         if self.load:
@@ -202,6 +204,7 @@ class TISSUECARTO_OT_movie_run(_FileOperator, bpy.types.Operator):
         job = self._job
         if event.type == "ESC":
             job.cancel()
+            job.close()
             self._stop_timer(context)
             s.movie_status = "cancelled: run again to resume"
             self.report({"WARNING"}, "movie run cancelled; running it again resumes it")

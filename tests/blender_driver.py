@@ -1,0 +1,285 @@
+"""Runs inside Blender's Python (``bpy``): installs the extension zip, runs each operator on the
+files named in a JSON config and saves what came out (arrays in an npz, the rest in JSON) for
+tests/test_blender.py to compare with the library. Not collected by pytest (no ``test_``).
+
+    BLENDER_USER_RESOURCES=DIR python-with-bpy tests/blender_driver.py CONFIG.json
+
+tissuecarto must come from the extension's wheels: the driver fails if it is importable before
+the extension is installed.
+"""
+
+import hashlib
+import importlib.util
+import json
+import sys
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+T0 = time.perf_counter()
+cfg = json.loads(Path(sys.argv[1]).read_text())
+out = Path(cfg["results"])
+arrays: dict[str, np.ndarray] = {}
+res: dict = {"timings": {}}
+
+
+def lap(what: str) -> None:
+    res["timings"][what] = round(time.perf_counter() - T0, 2)
+
+
+# ------------------------------------------------------------------ install the extension
+res["tissuecarto_before_install"] = importlib.util.find_spec("tissuecarto") is not None
+r = bpy.ops.extensions.package_install_files(filepath=cfg["zip"], repo="user_default",
+                                             enable_on_install=True)
+res["install"] = sorted(r)
+res["addons"] = sorted(bpy.context.preferences.addons.keys())
+import tissuecarto
+from tissuecarto.blender.convert import image_from_pixels
+
+res["tissuecarto_file"] = tissuecarto.__file__
+res["numpy"] = np.__version__
+res["operators"] = sorted(dir(bpy.ops.tissuecarto))
+from tissuecarto.blender import operators, timeline
+
+res["addon_operators"] = sorted(c.bl_idname for c in (*operators.CLASSES, *timeline.CLASSES))
+res["panels"] = sorted(name for name in dir(bpy.types) if name.startswith("TISSUECARTO_PT_"))
+res["panel_category"] = bpy.types.TISSUECARTO_PT_volume.bl_category
+lap("install")
+
+C = bpy.context
+S = C.scene.tissuecarto
+
+
+def select(active, *others):
+    for o in C.view_layer.objects:
+        o.select_set(False)
+    for o in (active, *others):
+        o.select_set(True)
+    C.view_layer.objects.active = active
+
+
+def positions(obj) -> np.ndarray:
+    co = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def loop_data(obj) -> tuple[np.ndarray, np.ndarray | None]:
+    me = obj.data
+    lv = np.empty(len(me.loops), dtype=np.int32)
+    me.loops.foreach_get("vertex_index", lv)
+    uv = None
+    if me.uv_layers.active is not None:
+        uv = np.empty(len(me.loops) * 2, dtype=np.float32)
+        me.uv_layers.active.data.foreach_get("uv", uv)
+        uv = uv.reshape(-1, 2)
+    return lv.reshape(-1, 3), uv
+
+
+def load(path: str):
+    r = bpy.ops.tissuecarto.load_mesh(filepath=path)
+    assert r == {"FINISHED"}, r
+    return C.active_object
+
+
+def snapshot() -> str:
+    """A digest of the scene: data names, settings, active object's positions and UVs."""
+    parts = []
+    for coll in (bpy.data.objects, bpy.data.meshes, bpy.data.images, bpy.data.materials):
+        parts.append(sorted(x.name for x in coll))
+    parts.append([getattr(S, k) if not hasattr(getattr(S, k), "__len__") or isinstance(
+        getattr(S, k), str) else list(getattr(S, k)) for k in S.bl_rna.properties
+        if k != "rna_type"])
+    for o in bpy.data.objects:
+        if o.type == "MESH":
+            parts.append([o.name, len(o.data.materials), len(o.data.attributes),
+                          hashlib.sha1(positions(o).tobytes()).hexdigest()])
+            _lv, uv = loop_data(o)
+            parts.append(hashlib.sha1(b"" if uv is None else uv.tobytes()).hexdigest())
+    return hashlib.sha1(json.dumps(parts, default=str).encode()).hexdigest()
+
+
+# ---------------------------------------------------------------------------- volume, mesh
+r = bpy.ops.tissuecarto.load_volume(filepath=cfg["volume"])
+res["load_volume"] = sorted(r)
+res["volume_info"] = S.volume_info
+key = load(cfg["keyframe"])
+res["keyframe_name"] = key.name
+lv, uv = loop_data(key)
+arrays["keyframe_positions"], arrays["keyframe_loops"], arrays["keyframe_uv"] = (
+    positions(key), lv, uv)
+
+# ------------------------------------------------------------------------------- project
+offsets = cfg["offsets"]
+r = bpy.ops.tissuecarto.project(offsets=" ".join(map(str, offsets)), grid=cfg["grid"], layer=1)
+res["project"] = sorted(r)
+info = key["tissuecarto_projection"].to_dict()
+res["projection_images"] = info["images"]
+for name in info["images"]:
+    img = bpy.data.images[name]
+    w, h = img.size
+    px = np.empty(w * h * 4, dtype=np.float32)
+    img.pixels.foreach_get(px)
+    arrays[f"image {name}"] = image_from_pixels(px, h, w)
+mat = key.data.materials[0]
+tex = mat.node_tree.nodes.active
+link = tex.inputs["Vector"].links[0] if tex.inputs["Vector"].is_linked else None
+res["material"] = {
+    "name": mat.name, "tex_type": tex.bl_idname, "tex_image": tex.image.name,
+    "vector_from": link.from_node.bl_idname if link else None,
+    "vector_socket": link.from_socket.name if link else None,
+    "uv_map": link.from_node.uv_map if link else None,
+    "mesh_uv_layer": key.data.uv_layers.active.name,
+    "surface_linked": any(n.bl_idname == "ShaderNodeOutputMaterial" and
+                          n.inputs["Surface"].is_linked for n in mat.node_tree.nodes),
+}
+r = bpy.ops.tissuecarto.save_projection(directory=cfg["save_dir"])
+res["save_projection"] = sorted(r)
+r = bpy.ops.tissuecarto.batch_project(directory=cfg["batch_dir"], output=cfg["batch_out"],
+                                      offsets=" ".join(map(str, offsets)), grid=cfg["grid"])
+res["batch_project"] = sorted(r)
+lap("project")
+
+# ------------------------------------------------------------------ slice plane, shading
+r = bpy.ops.tissuecarto.slice_plane(axis=cfg["slice_axis"], position=cfg["slice_position"],
+                                    channel=0)
+res["slice_plane"] = sorted(r)
+plane = C.active_object
+res["slice"] = plane["tissuecarto_slice"].to_dict()
+lv, uv = loop_data(plane)
+arrays["slice_positions"], arrays["slice_loops"], arrays["slice_uv"] = positions(plane), lv, uv
+simg = plane.data.materials[0].node_tree.nodes.active
+res["slice_interpolation"] = simg.interpolation
+w, h = simg.image.size
+px = np.empty(w * h * 4, dtype=np.float32)
+simg.image.pixels.foreach_get(px)
+arrays["slice_image"] = image_from_pixels(px, h, w, flip=False)  # row 0 = Blender's bottom
+
+select(key)
+r = bpy.ops.tissuecarto.vertex_shading(offset=cfg["shading_offset"], channel=0)
+res["vertex_shading"] = sorted(r)
+vals = np.empty(len(key.data.vertices), dtype=np.float32)
+key.data.attributes["tissuecarto_intensity"].data.foreach_get("value", vals)
+arrays["shading"] = vals
+res["color_attribute"] = key.data.color_attributes.active_color.name
+lap("slice+shading")
+
+# ------------------------------------------------------------------------ UV, align, wraps
+mid1 = load(cfg["midgut_1"])
+r = bpy.ops.tissuecarto.uv_map(method="cylindrical", repair=True)
+res["uv_map"] = sorted(r)
+lv, uv = loop_data(mid1)
+arrays["uv_map_loops"], arrays["uv_map_uv"] = lv, uv
+mid2 = load(cfg["midgut_2"])
+arrays["align_before"] = positions(mid2)
+select(mid1, mid2)
+r = bpy.ops.tissuecarto.align(scale=True, shear=False)
+res["align"] = sorted(r)
+arrays["align_after"] = positions(mid2)
+lap("uv+align")
+
+src = load(cfg["keyframe"])
+tgt = load(cfg["wrap_target"])
+select(src, tgt)
+r = bpy.ops.tissuecarto.shrinkwrap()
+res["shrinkwrap"] = sorted(r)
+lv, uv = loop_data(src)
+arrays["shrinkwrap_positions"], arrays["shrinkwrap_loops"], arrays["shrinkwrap_uv"] = (
+    positions(src), lv, uv)
+src2 = load(cfg["keyframe"])
+select(src2, tgt)
+r = bpy.ops.tissuecarto.wrap_moebius()
+res["wrap_moebius"] = sorted(r)
+lv, uv = loop_data(src2)
+arrays["moebius_positions"], arrays["moebius_loops"] = positions(src2), lv
+lap("wraps")
+
+r = bpy.ops.tissuecarto.mesh_from_segmentation(filepath=cfg["mask"], threshold=0.5)
+res["mesh_from_segmentation"] = sorted(r)
+lv, _ = loop_data(C.active_object)
+arrays["segmentation_positions"], arrays["segmentation_loops"] = (
+    positions(C.active_object), lv)
+lap("segmentation")
+
+# ------------------------------------------------------------------------------ errors
+nouv = load(cfg["midgut_1_plain"])
+
+
+def attempt(label: str, call) -> None:
+    before = snapshot()
+    try:
+        result = call()
+        message = None
+    except RuntimeError as exc:
+        result, message = None, str(exc)
+    res.setdefault("errors", {})[label] = {
+        "result": sorted(result) if result else None, "message": message,
+        "traceback": bool(message) and "Traceback" in message,
+        "unchanged": snapshot() == before}
+
+
+select(nouv)
+attempt("project without UV map", lambda: bpy.ops.tissuecarto.project(offsets="0", grid=32))
+attempt("missing volume file",
+        lambda: bpy.ops.tissuecarto.load_volume(filepath=cfg["missing"]))
+attempt("zero voxel size", lambda: bpy.ops.tissuecarto.load_volume(
+    filepath=cfg["volume"], voxel_size=(0.0, 1.0, 1.0)))
+attempt("negative voxel size", lambda: bpy.ops.tissuecarto.load_volume(
+    filepath=cfg["volume"], voxel_size=(-2.0, 1.5, 1.5)))
+attempt("missing mesh file", lambda: bpy.ops.tissuecarto.load_mesh(filepath=cfg["missing"]))
+attempt("missing run folder", lambda: bpy.ops.tissuecarto.load_run(directory=cfg["missing"]))
+attempt("slice outside the volume", lambda: bpy.ops.tissuecarto.slice_plane(
+    axis=0, position=1e6, channel=0))
+attempt("align without a selection", lambda: bpy.ops.tissuecarto.align())
+attempt("shrinkwrap without a target", lambda: bpy.ops.tissuecarto.shrinkwrap())
+select(key)
+attempt("layer out of range", lambda: bpy.ops.tissuecarto.project(offsets="0", grid=32,
+                                                                   layer=3))
+attempt("bad offsets", lambda: bpy.ops.tissuecarto.project(offsets="a b", grid=32))
+attempt("save without projection", lambda: (select(nouv), bpy.ops.tissuecarto.save_projection(
+    directory=cfg["save_dir"]))[1])
+lap("errors")
+
+# ------------------------------------------------------------------------------ movies
+r = bpy.ops.tissuecarto.movie_run(filepath=cfg["small_movie"], load=True)
+res["movie_run"] = sorted(r)
+res["movie_run_object"] = C.active_object.name
+lap("movie_run")
+
+r = bpy.ops.tissuecarto.load_run(directory=cfg["run"], layer=0, channel=0)
+res["load_run"] = sorted(r)
+run_obj = C.active_object
+res["run_object"] = run_obj.name
+res["run_shape_keys"] = [k.name for k in run_obj.data.shape_keys.key_blocks]
+for t in cfg["frames"]:
+    C.scene.frame_set(t)
+    dg = C.evaluated_depsgraph_get()
+    ev = run_obj.evaluated_get(dg)
+    me = ev.to_mesh()
+    co = np.empty(len(me.vertices) * 3, dtype=np.float32)
+    me.vertices.foreach_get("co", co)
+    ev.to_mesh_clear()
+    arrays[f"run_frame_{t}"] = co.reshape(-1, 3)
+rtex = run_obj.data.materials[0].node_tree.nodes.active
+iu = rtex.image_user
+res["run_image"] = {"source": rtex.image.source, "filepath": bpy.path.abspath(rtex.image.filepath),
+                    "frame_start": iu.frame_start, "frame_offset": iu.frame_offset,
+                    "frame_duration": iu.frame_duration, "auto_refresh": iu.use_auto_refresh}
+res["frame_range"] = [C.scene.frame_start, C.scene.frame_end]
+
+r = bpy.ops.tissuecarto.load_run(directory=cfg["run_mixed"], layer=0, channel=0)
+res["load_run_mixed"] = sorted(r)
+mixed = C.active_object
+res["mixed_has_table"] = "tissuecarto_run_frames" in mixed
+res["mixed_vertices"] = {}
+for t in cfg["mixed_frames"]:
+    C.scene.frame_set(t)
+    res["mixed_vertices"][str(t)] = len(mixed.data.vertices)
+lap("load_run")
+
+np.savez(out.with_suffix(".npz"), **{k: v for k, v in arrays.items() if v is not None})
+out.write_text(json.dumps(res, indent=1, default=str))
+print(f"blender driver: done in {time.perf_counter() - T0:.1f} s")
+sys.stdout.flush()
