@@ -1,0 +1,159 @@
+"""The Blender add-on's parts that need no bpy: conversions, slice planes, the extension's
+manifest and tissuecarto wheel, run folders as image sequences, the background movie job."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+import zipfile
+
+import numpy as np
+import pytest
+
+import tissuecarto as tc
+from tissuecarto.blender.convert import (
+    axis_matrix,
+    image_from_pixels,
+    loops_from_mesh,
+    mesh_from_loops,
+    parse_offsets,
+    pixels_from_image,
+    slice_plane,
+)
+from tissuecarto.blender.extension import manifest_text, tissuecarto_wheel
+from tissuecarto.errors import ConfigError, TissuecartoError
+from tissuecarto.synthetic import ellipsoid, synthetic_movie, write_synthetic_movie
+
+try:
+    import tomllib
+except ImportError:  # Python 3.10
+    import tomli as tomllib
+
+
+def test_loops_round_trip_keeps_positions_faces_and_seams():
+    mesh = tc.cylindrical_uv(ellipsoid((20.0, 10.0, 8.0), subdivisions=3))
+    arrays = loops_from_mesh(mesh)
+    corner_uv = arrays["loop_uv"].reshape(-1, 3, 2)
+    back = mesh_from_loops(arrays["vertices"], arrays["loop_vertices"].reshape(-1, 3),
+                           corner_uv)
+    np.testing.assert_array_equal(back.faces, mesh.faces)
+    np.testing.assert_allclose(back.vertices, mesh.vertices, atol=1e-5)
+    np.testing.assert_allclose(back.uv[back.uv_faces], mesh.uv[mesh.uv_faces], atol=1e-6)
+    assert len(back.uv) == len(mesh.uv) > mesh.n_vertices  # the seam's UV copies survive
+    assert len(back.seam_edges()) == len(mesh.seam_edges()) > 0
+
+
+def test_pixels_run_bottom_up_and_nan_is_transparent():
+    img = np.arange(12, dtype=np.float32).reshape(3, 4)
+    img[0, 1] = np.nan
+    px = pixels_from_image(img).reshape(3, 4, 4)
+    np.testing.assert_array_equal(px[2, :, 0], [0, 0, 2, 3])  # Blender's top row = row 0
+    assert px[2, 1, 3] == 0 and px[0, 0, 3] == 1
+    back = image_from_pixels(px.reshape(-1), 3, 4)
+    np.testing.assert_array_equal(np.isnan(back), np.isnan(img))
+    np.testing.assert_array_equal(back[np.isfinite(img)], img[np.isfinite(img)])
+    unflipped = pixels_from_image(img, flip=False).reshape(3, 4, 4)
+    assert unflipped[2, 0, 0] == img[2, 0]
+
+
+def test_slice_plane_texels_sit_on_voxel_centres():
+    data = np.random.default_rng(1).random((2, 5, 6, 7)).astype(np.float32)
+    vol = tc.Volume(data, voxel_size=(2.0, 0.5, 0.25), origin=(10.0, -1.0, 3.0))
+    sp = slice_plane(vol, 2, 3.0 + 4 * 0.25 + 0.1, channel=1)
+    assert sp.index == 4 and sp.position == pytest.approx(4.0)
+    np.testing.assert_array_equal(sp.image, data[1, :, :, 4])  # rows z, columns y
+    h, w = sp.image.shape
+    p00, p10, p01 = (sp.corners[np.flatnonzero((sp.corner_uv == c).all(1))[0]]
+                     for c in ([0, 0], [1, 0], [0, 1]))
+    r, j = 3, 5
+    p = p00 + (j + 0.5) / w * (p10 - p00) + (r + 0.5) / h * (p01 - p00)
+    np.testing.assert_allclose(vol.to_voxels(p), [r, j, 4])
+    with pytest.raises(ValueError, match="outside the volume"):
+        slice_plane(vol, 0, 100.0)
+    with pytest.raises(ValueError, match="channel 2"):
+        slice_plane(vol, 0, 10.0, channel=2)
+
+
+def test_offsets_and_axis_conversion():
+    assert parse_offsets("-2, 0 2.5") == [-2.0, 0.0, 2.5]
+    for bad in ("", "a", "1 nan"):
+        with pytest.raises(ValueError, match="offsets"):
+            parse_offsets(bad)
+    np.testing.assert_array_equal(axis_matrix("NONE"), np.eye(3))
+    np.testing.assert_array_equal(axis_matrix("Y_UP") @ [0, 1, 0], [0, 0, 1])  # up is up
+
+
+def test_manifest_is_schema_1_with_wheels_platforms_and_file_permission():
+    text = manifest_text(version="1.2.3", wheels=["./wheels/a-1-py3-none-any.whl"],
+                         platforms=["macos-arm64"])
+    m = tomllib.loads(text)
+    assert m["schema_version"] == "1.0.0" and m["id"] == "tissuecarto"
+    assert m["type"] == "add-on" and m["blender_version_min"] == "4.2.0"
+    assert m["wheels"] == ["./wheels/a-1-py3-none-any.whl"]
+    assert m["platforms"] == ["macos-arm64"] and m["permissions"]["files"]
+    with pytest.raises(ConfigError, match="platform"):
+        manifest_text(version="1", wheels=[], platforms=["amiga"])
+
+
+def test_tissuecarto_wheel_installs_by_unzipping(tmp_path):
+    whl = tissuecarto_wheel(tmp_path, requirements=["scipy>=1.10"])
+    with zipfile.ZipFile(whl) as z:
+        names = set(z.namelist())
+        meta = z.read(f"tissuecarto-{tc.__version__}.dist-info/METADATA").decode()
+        z.extractall(tmp_path / "site")
+    assert "tissuecarto/blender/__init__.py" in names and "tissuecarto/data/midgut.npz" in names
+    assert not any("__pycache__" in n for n in names)
+    assert "Requires-Dist: scipy>=1.10" in meta
+    r = subprocess.run([sys.executable, "-c", "import tissuecarto; print(tissuecarto.__file__)"],
+                       cwd=tmp_path / "site", capture_output=True, text=True, check=False,
+                       env={"PYTHONPATH": str(tmp_path / "site"), "PATH": ""})
+    assert r.returncode == 0 and str(tmp_path / "site") in r.stdout
+
+
+def test_cli_rejects_an_unknown_platform():
+    r = subprocess.run([sys.executable, "-m", "tissuecarto", "blender-extension", "--platform",
+                        "amiga"], capture_output=True, text=True, check=False)
+    assert r.returncode == 2 and "invalid choice" in r.stderr
+
+
+def test_read_run_names_the_folder_without_run_json(tmp_path):
+    from tissuecarto.blender.runs import read_run
+
+    with pytest.raises(TissuecartoError, match=str(tmp_path.name)):
+        read_run(tmp_path)
+
+
+def test_movie_job_cancels_resumes_and_plays_as_pngs(tmp_path):
+    from PIL import Image
+
+    from tissuecarto.blender.movie_job import MovieJob
+    from tissuecarto.blender.runs import frame_image_path, read_run, write_frame_images
+
+    mv = synthetic_movie(shape=ellipsoid((26.0, 15.0, 15.0), subdivisions=4),
+                         deformation="moderate", n_frames=6, n_vertices=600, n_spots=40,
+                         voxel_size=(2.0, 1.5, 1.5), seed=3)
+    toml = write_synthetic_movie(tmp_path, movie=mv, regime="shrinkwrap", grid=256)
+    job = MovieJob(toml)
+    job.start()
+    deadline = time.monotonic() + 300
+    while job.done_count() < 1 and job.running and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert job.running, f"the run ended before it could be cancelled: {job.output_text()}"
+    job.cancel()
+    assert job.cancelled and job.returncode not in (0, None)
+    stopped_at = job.done_count()
+    assert 1 <= stopped_at < 2 * job.n_frames
+    job.close()
+    again = MovieJob(toml)
+    again.start()
+    assert again.wait(600) == 0, again.output_text()
+    assert again.progress == 1.0 and again.done_count() == 2 * again.n_frames
+    again.close()
+    frames = read_run(again.output)
+    assert frames.times == list(range(6)) and frames.same_connectivity
+    paths, (lo, hi) = write_frame_images(again.output, frames.times, layer=1, channel=0)
+    assert paths == [frame_image_path(again.output, t, 1, 0) for t in frames.times]
+    pngs = [np.asarray(Image.open(p)) for p in paths]
+    assert pngs[0].dtype == np.uint16 and max(p.max() for p in pngs) == 65535
+    assert lo < hi
