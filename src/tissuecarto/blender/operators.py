@@ -309,6 +309,9 @@ class TISSUECARTO_OT_project(_Operator, bpy.types.Operator):
     grid: IntProperty(name="Grid", default=256, min=2, max=8192)
     layer: IntProperty(name="Layer shown", default=0, min=0)
     channel: IntProperty(name="Channel shown", default=0, min=0)
+    margin: FloatProperty(name="Margin", default=0.0, min=0.0, max=0.1,
+                          description="UV distance beyond the layout that still gets the "
+                                      "nearest layout values (hides seams when filtering)")
 
     def run(self, context):
         from ..projection import project
@@ -322,7 +325,7 @@ class TISSUECARTO_OT_project(_Operator, bpy.types.Operator):
         if self.channel >= vol.n_channels:
             raise AddonError(f"channel {self.channel} out of range: the volume has "
                              f"{vol.n_channels}")
-        proj = project(mesh, vol, offsets=offs, grid=self.grid)
+        proj = project(mesh, vol, offsets=offs, grid=self.grid, margin=self.margin)
         g = proj.grid
         images = {}
         for c in range(proj.n_channels):
