@@ -89,9 +89,9 @@ def snapshot() -> str:
     parts = []
     for coll in (bpy.data.objects, bpy.data.meshes, bpy.data.images, bpy.data.materials):
         parts.append(sorted(x.name for x in coll))
-    parts.append([getattr(S, k) if not hasattr(getattr(S, k), "__len__") or isinstance(
-        getattr(S, k), str) else list(getattr(S, k)) for k in S.bl_rna.properties
-        if k != "rna_type"])
+    names = [p.identifier for p in S.bl_rna.properties if p.identifier != "rna_type"]
+    values = [getattr(S, k) for k in names]
+    parts.append([v if isinstance(v, (str, int, float, bool)) else list(v) for v in values])
     for o in bpy.data.objects:
         if o.type == "MESH":
             parts.append([o.name, len(o.data.materials), len(o.data.attributes),

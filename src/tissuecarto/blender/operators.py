@@ -268,7 +268,7 @@ class TISSUECARTO_OT_uv_map(_Operator, bpy.types.Operator):
         if self.repair:
             new = repair_uv(new)
         set_uv(obj, new)
-        self.report({"INFO"}, f"{self.method} UV map, {len(flipped_triangles(new))} flipped "
+        self.report({"INFO"}, f"{self.method} UV map, {int(np.count_nonzero(flipped_triangles(new)))} flipped "
                               f"triangle(s)")
 
 
