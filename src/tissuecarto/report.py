@@ -20,12 +20,24 @@ from .io.atomic import atomic_write_bytes, atomic_write_text
 from .mesh import Mesh
 
 __all__ = [
+    "DRIFT_MAX_PX",
+    "DRIFT_MEDIAN_PX",
+    "DriftWarning",
+    "drift_summary",
+    "flagged_frames",
+    "frame_drift",
+    "plot_drift",
     "plot_metrics",
     "projection_montage",
     "render_uv_grid",
     "summarize",
     "write_report",
 ]
+
+DRIFT_MEDIAN_PX = 1.0
+"""Default threshold (px) on a frame's median patch shift (:func:`write_report`)."""
+DRIFT_MAX_PX = 3.0
+"""Default threshold (px) on a frame's largest patch shift (:func:`write_report`)."""
 
 
 def _figure(w: float, h: float, dpi: int = 110):
@@ -184,8 +196,15 @@ def _b64(png: bytes) -> str:
     return "data:image/png;base64," + base64.b64encode(png).decode()
 
 
-def write_report(run, cfg=None, extra: dict | None = None) -> dict[str, Path]:
+def write_report(run, cfg=None, extra: dict | None = None, *,
+                 drift_median_px: float = DRIFT_MEDIAN_PX,
+                 drift_max_px: float = DRIFT_MAX_PX,
+                 drift_options: dict | None = None) -> dict[str, Path]:
     """Write OUT/report.json, OUT/plots/*.png and OUT/report.html for a finished run.
+
+    Each frame entry of ``run.frames`` gets a ``drift`` entry (see :func:`frame_drift`):
+    the image-based drift of its projection against the previous frame and against its
+    keyframe, flagged over the thresholds.
 
     Parameters
     ----------
@@ -195,6 +214,12 @@ def write_report(run, cfg=None, extra: dict | None = None) -> dict[str, Path]:
         Recorded in the page.
     extra : dict, optional
         More movie-level numbers to record (e.g. ground-truth drift of a synthetic movie).
+    drift_median_px, drift_max_px : float
+        A frame is flagged when the median or the max of its patch shifts, against the
+        previous frame or against its keyframe, is over these (px).
+    drift_options : dict, optional
+        Passed to :func:`tissuecarto.drift.patch_shifts` (default: 32 px patches, not
+        overlapping).
 
     Returns
     -------
@@ -207,13 +232,21 @@ def write_report(run, cfg=None, extra: dict | None = None) -> dict[str, Path]:
 
     out = Path(run.output)
     frames = run.frames
+    drift_med, drift_max = _check_threshold(drift_median_px, "drift_median_px"), \
+        _check_threshold(drift_max_px, "drift_max_px")
+    frame_drift(out, frames, median_px=drift_med, max_px=drift_max,
+                layer=_surface_layer(cfg), options=drift_options)
     summary = summarize(frames)
+    summary["drift"] = {"thresholds_px": {"median": drift_med, "max": drift_max},
+                        "flagged": [f["t"] for f in flagged_frames(frames)]}
     if extra:
         summary.update(extra)
     doc = {"version": __version__, "summary": summary, "frames": frames}
     paths = {"json": atomic_write_text(out / "report.json", json.dumps(doc, indent=1,
                                                                         default=str))}
-    plots: dict[str, bytes] = {"metrics": plot_metrics(frames)}
+    plots: dict[str, bytes] = {"metrics": plot_metrics(frames),
+                               "drift": plot_drift(frames, median_px=drift_med,
+                                                   max_px=drift_max)}
     times = [f["t"] for f in frames]
     movie = out / "movie.tif"
     if movie.exists():
@@ -248,12 +281,14 @@ def write_report(run, cfg=None, extra: dict | None = None) -> dict[str, Path]:
 <title>tissuecarto movie report</title>
 <style>body{{font-family:sans-serif;margin:2em;max-width:1200px}}
 table{{border-collapse:collapse;font-size:13px}}td,th{{border:1px solid #ccc;padding:3px 6px}}
-img{{max-width:100%}}pre{{background:#f4f4f4;padding:1em;overflow:auto}}</style></head><body>
+img{{max-width:100%}}pre{{background:#f4f4f4;padding:1em;overflow:auto}}
+tr.flagged td{{background:#fde0dc}}</style></head><body>
 <h1>tissuecarto movie report</h1>
 <p>tissuecarto {html.escape(__version__)} — {len(frames)} frames, output
 <code>{html.escape(str(out))}</code>.</p>
 <h2>Summary</h2><pre>{html.escape(json.dumps(summary, indent=1, default=str))}</pre>
 <h2>Frames</h2><table><tr>{''.join(f'<th>{h}</th>' for h in head)}</tr>{''.join(rows)}</table>
+{_drift_html(frames, drift_med, drift_max)}
 {''.join(sections)}
 <h2>Configuration</h2><pre>{html.escape(json.dumps(cfg.to_dict() if cfg is not None else {},
                                                    indent=1, default=str))}</pre>
@@ -268,3 +303,199 @@ def _fmt(x) -> str:
     except (TypeError, ValueError):
         return "–"
     return "–" if not np.isfinite(x) else f"{x:.3g}"
+
+
+# ------------------------------------------------------------------------------------ drift
+_DRIFT_OPTIONS = {"patch": 32, "step": 32}
+
+
+def _check_threshold(x, name: str) -> float:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        v = float("nan")
+    if not np.isfinite(v) or v < 0:
+        raise ValueError(f"{name} must be a number >= 0, got {x!r}")
+    return v
+
+
+def _surface_layer(cfg) -> int | None:
+    """The layer whose offset is closest to the surface (None: the middle one)."""
+    offsets = getattr(cfg, "offsets", None)
+    if offsets is None or not len(offsets):
+        return None
+    return int(np.argmin(np.abs(np.asarray(offsets, dtype=np.float64))))
+
+
+def _read_frame_projection(out: Path, t: int) -> np.ndarray:
+    """Frame ``t``'s projection (Z=layers, C, Y, X) float32 from the run folder.
+
+    The one place the report reads projections (to become ``RunFolder.read_projection``)."""
+    from .movie import _projection_files, _read_projection_stack
+
+    return _read_projection_stack(_projection_files(out, t)["projection"])
+
+
+def frame_drift(out, frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
+                max_px: float = DRIFT_MAX_PX, layer: int | None = None,
+                options: dict | None = None) -> list[dict]:
+    """Measure each frame's drift and store it as the frame entry's ``drift``.
+
+    For each frame, its projection (layer ``layer``, default the middle one; all channels)
+    is compared with the previous frame's and with its keyframe's by
+    :func:`tissuecarto.drift.movie_drift`. Where a projection cannot be read, nothing is
+    measured: every frame gets ``drift = {"error": ...}``, with a :class:`DriftWarning`.
+
+    Parameters
+    ----------
+    out : path
+        The run folder (``projections/frame_{t:04d}.tif``).
+    frames : list of dict
+        The report's frame entries (``t``, ``keyframe``), in movie order; changed in place.
+    median_px, max_px : float
+        Flag thresholds (px): ``drift["flagged"]`` is True when the median or the max of the
+        patch shifts against the previous frame or the keyframe is over them, and
+        ``drift["reasons"]`` says which.
+    layer : int, optional
+    options : dict, optional
+        Passed to :func:`tissuecarto.drift.patch_shifts` (default 32 px patches, step 32).
+
+    Returns
+    -------
+    list of dict
+        ``frames``.
+    """
+    import warnings
+
+    from .drift import movie_drift
+
+    out = Path(out)
+    opts = dict(_DRIFT_OPTIONS, **(options or {}))
+    times = [int(f["t"]) for f in frames]
+    keys = {t: int(f["keyframe"]) if f.get("keyframe") is not None else t
+            for t, f in zip(times, frames)}
+
+    def image(t: int) -> np.ndarray:
+        stack = _read_frame_projection(out, t)
+        return stack[stack.shape[0] // 2 if layer is None else layer]
+
+    try:
+        res = movie_drift(times, keys, image, **opts)
+    except (OSError, ValueError) as exc:
+        warnings.warn(f"report: drift not measured ({exc})", DriftWarning, stacklevel=2)
+        for f in frames:
+            f["drift"] = {"error": str(exc)}
+        return frames
+    for f in frames:
+        d = res[int(f["t"])]
+        reasons = []
+        for kind in ("previous", "keyframe"):
+            s = d[kind]
+            if s is None or s["median_px"] is None:
+                continue
+            if s["median_px"] > median_px:
+                reasons.append(f"median {s['median_px']:.2f} px vs {kind} "
+                               f"(t={d[kind + '_t']}) > {median_px:g}")
+            if s["max_px"] > max_px:
+                reasons.append(f"max {s['max_px']:.2f} px vs {kind} "
+                               f"(t={d[kind + '_t']}) > {max_px:g}")
+        f["drift"] = dict(d, flagged=bool(reasons), reasons=reasons)
+    return frames
+
+
+class DriftWarning(UserWarning):
+    """The report could not measure the drift of the projections (files missing or
+    unreadable)."""
+
+
+def flagged_frames(frames: list[dict]) -> list[dict]:
+    """The frame entries whose ``drift`` is flagged (see :func:`frame_drift`)."""
+    return [f for f in frames if (f.get("drift") or {}).get("flagged")]
+
+
+def drift_summary(frames: list[dict]) -> list[str]:
+    """Lines for the command line: the worst drift, and each flagged frame with its reasons.
+    Empty when no drift was measured."""
+    measured = [f for f in frames if isinstance(f.get("drift"), dict)
+                and "error" not in f["drift"]]
+    if not measured:
+        errs = [f["drift"]["error"] for f in frames if isinstance(f.get("drift"), dict)]
+        return [f"drift: not measured ({errs[0]})"] if errs else []
+
+    def worst(kind: str, stat: str) -> float | None:
+        v = [(f["drift"].get(kind) or {}).get(stat) for f in measured]
+        v = [x for x in v if x is not None]
+        return max(v) if v else None
+
+    def f2(x) -> str:
+        return "–" if x is None else f"{x:.2f}"
+
+    lines = [(f"drift (px, median / max of patch shifts, worst frame): vs previous "
+             f"{f2(worst('previous', 'median_px'))} / {f2(worst('previous', 'max_px'))}, vs "
+             f"keyframe {f2(worst('keyframe', 'median_px'))} / "
+             f"{f2(worst('keyframe', 'max_px'))}")]
+    bad = flagged_frames(measured)
+    if bad:
+        lines.append(f"drift: {len(bad)} frame(s) flagged: "
+                     + ", ".join(str(f["t"]) for f in bad))
+        lines += [f"  t={f['t']}: " + "; ".join(f["drift"]["reasons"]) for f in bad]
+    else:
+        lines.append("drift: no frame over the thresholds")
+    return lines
+
+
+def plot_drift(frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
+               max_px: float = DRIFT_MAX_PX) -> bytes:
+    """PNG of each frame's drift (px): median, p95 and max of its patch shifts against the
+    previous frame (left) and against its keyframe (right), with the flag thresholds;
+    flagged frames are marked."""
+    t = np.array([f["t"] for f in frames])
+    fig = _figure(10, 3.4)
+    axs = fig.subplots(1, 2, sharey=True)
+    for ax, kind in zip(axs, ("previous", "keyframe")):
+        for stat, color in (("median_px", "C0"), ("p95_px", "C1"), ("max_px", "C3")):
+            v = [_get(f, "drift", kind, stat) for f in frames]
+            ax.plot(t, v, marker=".", color=color, label=stat.replace("_px", ""))
+        ax.axhline(median_px, color="C0", ls=":", lw=1, label=f"median limit {median_px:g}")
+        ax.axhline(max_px, color="C3", ls=":", lw=1, label=f"max limit {max_px:g}")
+        flag = [f["t"] for f in flagged_frames(frames)]
+        for ft in flag:
+            ax.axvspan(ft - 0.4, ft + 0.4, color="red", alpha=0.12, lw=0)
+        ax.set_title(f"drift vs {kind} frame (patch shifts)")
+        ax.set_xlabel("frame t")
+        ax.legend(fontsize=7)
+    axs[0].set_ylabel("px")
+    fig.tight_layout()
+    return _png(fig)
+
+
+def _drift_html(frames: list[dict], median_px: float, max_px: float) -> str:
+    """The report's drift section: one row per frame, flagged rows highlighted."""
+    if not any(isinstance(f.get("drift"), dict) for f in frames):
+        return ""
+    errs = [f["drift"]["error"] for f in frames if "error" in (f.get("drift") or {})]
+    if errs:
+        return f"<h2>Drift</h2><p>Not measured: {html.escape(errs[0])}</p>"
+    rows = []
+    for f in frames:
+        d = f["drift"]
+        cells = [f["t"], d.get("keyframe_t")]
+        for kind in ("previous", "keyframe"):
+            s = d.get(kind) or {}
+            cells += [_fmt(s.get("median_px")), _fmt(s.get("p95_px")), _fmt(s.get("max_px")),
+                      f"{s['used']}/{s['patches']}" if s else "–"]
+        cells.append("; ".join(d.get("reasons") or []) or "")
+        cls = " class='flagged'" if d.get("flagged") else ""
+        rows.append(f"<tr{cls}>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in cells)
+                    + "</tr>")
+    head = ("t", "keyframe", "prev median px", "prev p95", "prev max", "prev patches used",
+            "key median px", "key p95", "key max", "key patches used", "flagged")
+    bad = [str(f["t"]) for f in flagged_frames(frames)]
+    note = (f"<p><b>{len(bad)} frame(s) over the thresholds</b> (median &gt; {median_px:g} px "
+            f"or max &gt; {max_px:g} px): t = {', '.join(bad)}.</p>" if bad else
+            f"<p>No frame over the thresholds (median {median_px:g} px, max {max_px:g} px).</p>")
+    return (f"<h2>Drift</h2><p>Shifts of the projection's pattern (px), measured by correlation "
+            f"on a grid of patches, against the previous frame and against the keyframe; a map "
+            f"that follows the tissue keeps them near 0. Patches outside the map or without "
+            f"texture are left out (used/all).</p>{note}<table><tr>"
+            + "".join(f"<th>{h}</th>" for h in head) + "</tr>" + "".join(rows) + "</table>")

@@ -1,0 +1,463 @@
+"""Image-based drift between two projections of the same UV map.
+
+A map that follows the tissue keeps the tissue's pattern at the same place of the projection in
+every frame; where it does not, the pattern *drifts*. :func:`patch_shifts` measures the drift as
+local shifts of the projected image: both images are cut into a grid of square patches, and
+each patch's shift is found by correlation (Hann-windowed, channels combined; windowed
+cross-correlation by default, phase correlation on request), measured again with the moving
+patch cut at the first whole-pixel estimate (so that the window does not pull the shift towards
+zero), and refined to ``1 / upsample`` pixel by a matrix-multiply DFT around the correlation
+peak, in the manner of Guizar-Sicairos et al. (2008). All patches and channels are handled in
+batched FFTs: no Python loop over patches or pixels.
+
+Patches are left out, and counted, when
+
+* part of the patch lies outside the UV layout or the volume in either image (NaN pixels):
+  ``incomplete``;
+* no channel has texture above the noise in both images (the patch's standard deviation is
+  below ``min_texture`` times the image noise, estimated from the finest diagonal Haar wavelet
+  coefficients, which smooth signals and stripes along either axis leave at zero):
+  ``textureless``;
+* the correlation peak is too weak to trust (below ``min_peak``): ``unmatched``.
+
+:func:`image_drift` summarises the shift lengths (px) of the patches used as median, p95 and
+max; :func:`movie_drift` does so for every frame of a movie against its previous frame and
+against its keyframe.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["DriftStats", "PatchShifts", "image_drift", "movie_drift", "noise_sigma",
+           "patch_shifts", "summarize_shifts"]
+
+
+@dataclass(frozen=True, eq=False)
+class PatchShifts:
+    """Local shifts between two images, one per patch of a regular grid.
+
+    Attributes
+    ----------
+    centers : (n, 2) float64
+        Patch centres (row, col) in pixels of the images.
+    shifts : (n, 2) float64
+        Displacement (rows, cols) in pixels of the pattern from the reference image to the
+        moving image (``moving(x) ≈ reference(x - shift)``); NaN for patches left out.
+    peak : (n,) float64
+        Phase-correlation peak height (1: identical up to the shift; noise ~ 3 / patch).
+    status : (n,) <U11
+        ``"used"``, ``"incomplete"``, ``"textureless"`` or ``"unmatched"``.
+    patch : int
+        Patch side in pixels.
+    """
+
+    centers: np.ndarray
+    shifts: np.ndarray
+    peak: np.ndarray
+    status: np.ndarray
+    patch: int
+
+    @property
+    def used(self) -> np.ndarray:
+        """(n,) bool, the patches whose shift is measured."""
+        return self.status == "used"
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """(k,) float64, shift lengths in px of the used patches."""
+        return np.linalg.norm(self.shifts[self.used], axis=1)
+
+    def counts(self) -> dict[str, int]:
+        """Number of patches per status, and ``patches`` in all."""
+        out = {s: int(np.count_nonzero(self.status == s))
+               for s in ("used", "incomplete", "textureless", "unmatched")}
+        out["patches"] = len(self.status)
+        return out
+
+
+@dataclass(frozen=True)
+class DriftStats:
+    """Summary of the patch shifts between two projections, in pixels.
+
+    Attributes
+    ----------
+    median, p95, max : float or None
+        Of the shift lengths of the used patches (None when no patch could be used).
+    mean_shift : (float, float) or None
+        Mean displacement (rows, cols) px: a uniform slide of the map shows here.
+    patches, used, incomplete, textureless, unmatched : int
+        Patch counts.
+    patch : int
+        Patch side in pixels.
+    """
+
+    median: float | None
+    p95: float | None
+    max: float | None
+    mean_shift: tuple[float, float] | None
+    patches: int
+    used: int
+    incomplete: int
+    textureless: int
+    unmatched: int
+    patch: int
+
+    def as_dict(self) -> dict:
+        return {"median_px": self.median, "p95_px": self.p95, "max_px": self.max,
+                "mean_shift_px": None if self.mean_shift is None else list(self.mean_shift),
+                "patches": self.patches, "used": self.used, "incomplete": self.incomplete,
+                "textureless": self.textureless, "unmatched": self.unmatched,
+                "patch_px": self.patch}
+
+
+def _as_cyx(image: np.ndarray, name: str) -> np.ndarray:
+    arr = np.asarray(image, dtype=np.float64)
+    if arr.ndim == 2:
+        arr = arr[None]
+    if arr.ndim != 3:
+        raise ValueError(f"{name} must be (rows, cols) or (channels, rows, cols), got shape "
+                         f"{np.shape(image)}")
+    return arr
+
+
+def noise_sigma(image: np.ndarray) -> np.ndarray:
+    """Robust per-channel noise standard deviation of an image with NaN holes.
+
+    From the finest diagonal Haar wavelet coefficients ``(a - b - c + d) / 2`` of the 2x2 pixel
+    blocks (zero for any signal that is linear, or varies along one axis only; the noise's
+    standard deviation for white noise), by their median absolute value / 0.6745. Blocks with
+    NaN pixels are left out.
+
+    Parameters
+    ----------
+    image : (rows, cols) or (channels, rows, cols) array
+
+    Returns
+    -------
+    (channels,) float64
+        NaN for a channel without a complete 2x2 block.
+    """
+    arr = _as_cyx(image, "image")
+    c, h, w = arr.shape
+    h2, w2 = h // 2 * 2, w // 2 * 2
+    a = arr[:, 0:h2:2, 0:w2:2]
+    b = arr[:, 0:h2:2, 1:w2:2]
+    cc = arr[:, 1:h2:2, 0:w2:2]
+    d = arr[:, 1:h2:2, 1:w2:2]
+    hh = np.abs(a - b - cc + d).reshape(c, -1) / 2.0
+    out = np.full(c, np.nan)
+    for k in range(c):  # a loop over channels (a handful)
+        v = hh[k][np.isfinite(hh[k])]
+        if v.size:
+            out[k] = np.median(v) / 0.6745
+    return out
+
+
+def _patch_starts(n: int, patch: int, step: int) -> np.ndarray:
+    if n < patch:
+        return np.zeros(0, dtype=np.int64)
+    starts = np.arange(0, n - patch + 1, step)
+    return starts
+
+
+def _upsampled_corr(spec: np.ndarray, up: int, region: int, offsets: np.ndarray) -> np.ndarray:
+    """Batched upsampled inverse DFT of a Hermitian spectrum given by its half ``spec``
+    (n, p, p // 2 + 1) (``rfft2`` layout) on a (region, region) grid of step ``1 / up`` px
+    whose first sample is ``-offsets / up`` px (n, 2): the matrix-multiply DFT of
+    Guizar-Sicairos et al. (2008). Returns the real correlation (n, region, region)."""
+    _n, p, q = spec.shape
+    fr = np.fft.fftfreq(p, 1.0 / p)  # (p,) row frequencies, fft order
+    fc = np.arange(q, dtype=np.float64)  # (q,) column frequencies 0..p/2
+    mult = np.full(q, 2.0)  # the half spectrum stands for both halves
+    mult[0] = 1.0
+    if p % 2 == 0:
+        mult[-1] = 1.0
+    grid = np.arange(region, dtype=np.float64)
+    x_r = (grid[None, :] - offsets[:, 0, None]) / up  # (n, region) px
+    x_c = (grid[None, :] - offsets[:, 1, None]) / up
+    row = np.exp((2j * np.pi / p) * x_r[:, :, None] * fr[None, None, :])  # (n, region, p)
+    col = np.exp((2j * np.pi / p) * x_c[:, :, None] * fc[None, None, :]) * mult  # (n, reg, q)
+    return np.matmul(np.matmul(row, spec), col.transpose(0, 2, 1)).real
+
+
+def _cut(img: np.ndarray, rows: np.ndarray, cols: np.ndarray, patch: int) -> np.ndarray:
+    """(n, c, p, p) patches of a (c, h, w) image at origins (rows, cols) (inside the image)."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    win = sliding_window_view(img, (patch, patch), axis=(1, 2))  # (c, h-p+1, w-p+1, p, p)
+    return np.ascontiguousarray(win[:, rows, cols].transpose(1, 0, 2, 3))
+
+
+def _centred(x: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Patches (n, c, p, p) with NaN holes set to the patch mean, the mean removed and scaled
+    by the channel noise; with their standard deviation in noise units (n, c) and their
+    finite share (n,) (all channels)."""
+    fin = np.isfinite(x)
+    cnt = np.maximum(fin.sum(axis=(2, 3)), 1)
+    mean = np.where(fin, x, 0.0).sum(axis=(2, 3)) / cnt
+    y = np.where(fin, x - mean[..., None, None], 0.0)
+    std = np.sqrt((y * y).sum(axis=(2, 3)) / cnt)
+    return (y / sigma[None, :, None, None], std / sigma[None, :],
+            fin.all(axis=1).mean(axis=(1, 2)))
+
+
+def _spectra(y: np.ndarray) -> np.ndarray:
+    """Half spectra (``rfft2``) of Hann-windowed patches (n, c, p, p)."""
+    p = y.shape[-1]
+    hann = np.hanning(p + 2)[1:-1]
+    return np.fft.rfft2(y * np.outer(hann, hann))
+
+
+def _cross(fa: np.ndarray, fb: np.ndarray, weight: np.ndarray, normalization: str | None
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Cross-power half spectrum (k, p, q) of two sets of patch spectra (k, c, p, q),
+    channels combined with ``weight`` (k, c), and the factor (k,) that turns its correlation
+    peak into a score (1: a perfect match)."""
+    p = fa.shape[2]
+    w = weight[:, :, None, None]
+    cross = (fa * np.conj(fb) * w).sum(axis=1)
+    if normalization == "phase":
+        mag = np.abs(cross)
+        return cross / np.where(mag > 1e-30, mag, 1.0), np.full(len(fa), 1.0 / (p * p))
+    # plain cross-correlation, scored as a correlation coefficient (Parseval on the half
+    # spectrum: inner columns count twice)
+    mult = np.full(fa.shape[-1], 2.0)
+    mult[0] = 1.0
+    if p % 2 == 0:
+        mult[-1] = 1.0
+    ea = (np.abs(fa) ** 2 * w * mult).sum(axis=(1, 2, 3))
+    eb = (np.abs(fb) ** 2 * w * mult).sum(axis=(1, 2, 3))
+    return cross, 1.0 / np.sqrt(np.maximum(ea * eb, 1e-300))
+
+
+def _coarse_peak(spec: np.ndarray, p: int) -> tuple[np.ndarray, np.ndarray]:
+    """Integer correlation peak (k, 2) (signed) of half spectra (k, p, q) and its value."""
+    k = len(spec)
+    corr = np.fft.irfft2(spec, s=(p, p)).reshape(k, -1) * (p * p)
+    best = corr.argmax(axis=1)
+    loc = np.column_stack(np.unravel_index(best, (p, p))).astype(np.float64)
+    return np.where(loc > p // 2, loc - p, loc), corr[np.arange(k), best]
+
+
+def _fine_peak(spec: np.ndarray, p: int, upsample: int) -> tuple[np.ndarray, np.ndarray]:
+    """Correlation peak (k, 2) px to ``1 / upsample`` px, and its value."""
+    loc, val = _coarse_peak(spec, p)
+    if upsample > 1:  # refine on an upsampled grid of 1.5 px around the coarse peak
+        region = int(np.ceil(1.5 * upsample))
+        centre = region // 2
+        up = _upsampled_corr(spec, upsample, region, centre - loc * upsample)
+        flat = up.reshape(len(spec), -1)
+        ub = flat.argmax(axis=1)
+        fine = np.column_stack(np.unravel_index(ub, (region, region))).astype(np.float64)
+        loc = loc + (fine - centre) / upsample
+        val = flat[np.arange(len(spec)), ub]
+    return loc, val
+
+
+def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
+                 step: int | None = None, upsample: int = 20, min_texture: float = 2.0,
+                 min_peak: float | None = None, min_finite: float = 1.0,
+                 normalization: str | None = None, recentre: bool = True) -> PatchShifts:
+    """Local shifts of ``moving`` against ``reference`` by correlation on patches.
+
+    Parameters
+    ----------
+    reference, moving : (rows, cols) or (channels, rows, cols) array
+        Two projections (one layer) of the same UV map, same shape; NaN outside the map.
+    patch : int
+        Patch side in px (even, >= 8). Shifts up to about a quarter of it are measured
+        reliably.
+    step : int, optional
+        Distance between patch origins, px (default ``patch // 2``).
+    upsample : int
+        Subpixel precision ``1 / upsample`` px.
+    min_texture : float
+        A channel counts in a patch when its standard deviation there is at least this many
+        times the image noise (:func:`noise_sigma`) in both images.
+    min_peak : float, optional
+        Smallest correlation peak to trust: with ``normalization="phase"`` a fraction of a
+        perfect match, default ``6 / patch`` (pure noise gives about ``3.5 / patch``); without,
+        a correlation coefficient, default 0.6 (a blurred texture matched under 30 % noise
+        scores about 0.93, unrelated patches of it 0.35-0.55; a few sparse blobs can match
+        unrelated ones better than that, so this catches weak matches, not every wrong one).
+    min_finite : float
+        Share of finite pixels a patch needs in both images (default 1: complete patches).
+    normalization : {None, 'phase'}
+        None (default): windowed cross-correlation, scored as a correlation coefficient;
+        ``'phase'``: phase correlation (the cross-power spectrum normalized to unit modulus).
+        On blurred, noisy microscopy textures the plain correlation is the more precise: phase
+        correlation weighs the noise-only high frequencies as much as the signal (on a
+        Gaussian-blurred random texture with 5 % noise, 0.05 px vs 0.5 px median error).
+    recentre : bool
+        Measure again with each moving patch cut at the first estimate (rounded to a pixel),
+        which removes the window's pull towards zero shift.
+
+    Returns
+    -------
+    PatchShifts
+    """
+    ref = _as_cyx(reference, "reference")
+    mov = _as_cyx(moving, "moving")
+    if ref.shape != mov.shape:
+        raise ValueError(f"reference and moving differ in shape: {ref.shape} vs {mov.shape}")
+    patch = int(patch)
+    if patch < 8 or patch % 2:
+        raise ValueError(f"patch must be an even number >= 8, got {patch}")
+    step = patch // 2 if step is None else int(step)
+    if step < 1:
+        raise ValueError(f"step must be >= 1, got {step}")
+    upsample = int(upsample)
+    if upsample < 1:
+        raise ValueError(f"upsample must be >= 1, got {upsample}")
+    if not 0.0 < min_finite <= 1.0:
+        raise ValueError(f"min_finite must be in (0, 1], got {min_finite}")
+    if normalization not in ("phase", None):
+        raise ValueError(f"normalization must be 'phase' or None, got {normalization!r}")
+    if min_peak is None:
+        min_peak = 6.0 / patch if normalization == "phase" else 0.6
+    _c, h, w = ref.shape
+    rr, cc = np.meshgrid(_patch_starts(h, patch, step), _patch_starts(w, patch, step),
+                         indexing="ij")
+    rr, cc = rr.ravel(), cc.ravel()
+    n = len(rr)
+    centers = np.column_stack([rr + (patch - 1) / 2.0, cc + (patch - 1) / 2.0])
+    shifts = np.full((n, 2), np.nan)
+    peak = np.full(n, np.nan)
+    status = np.full(n, "used", dtype="<U11")
+    if n == 0:
+        return PatchShifts(centers, shifts, peak, status, patch)
+
+    def sigma(img):
+        s = noise_sigma(img)
+        return np.where(np.isfinite(s) & (s > 0), s, 1.0)
+
+    sig_a, sig_b = sigma(ref), sigma(mov)
+    ya, snr_a, fin_a = _centred(_cut(ref, rr, cc, patch), sig_a)
+    yb, snr_b, fin_b = _centred(_cut(mov, rr, cc, patch), sig_b)
+    complete = np.minimum(fin_a, fin_b) >= min_finite - 1e-12
+    textured = (snr_a >= min_texture) & (snr_b >= min_texture)  # (n, c)
+    status[~complete] = "incomplete"
+    status[complete & ~textured.any(axis=1)] = "textureless"
+    todo = np.flatnonzero(status == "used")
+    if len(todo) == 0:
+        return PatchShifts(centers, shifts, peak, status, patch)
+    weight = textured[todo].astype(np.float64)
+    fa, fb = _spectra(ya[todo]), _spectra(yb[todo])
+    if recentre:
+        # a first, whole-pixel estimate; then each moving patch is cut where it puts it, so
+        # that the window does not pull the measured shift towards zero
+        spec, _ = _cross(fa, fb, weight, normalization)
+        whole = -_coarse_peak(spec, patch)[0].astype(np.int64)
+        # cuts kept inside the image; a patch whose content has moved out of it by more
+        # than a pixel, or out of the map, or whose cut has no texture, is left out
+        r2 = np.clip(rr[todo] + whole[:, 0], 0, h - patch)
+        c2 = np.clip(cc[todo] + whole[:, 1], 0, w - patch)
+        clipped = np.column_stack([r2 - rr[todo], c2 - cc[todo]])
+        lost = np.zeros(len(todo), dtype="<U11")
+        lost[np.abs(clipped - whole).max(axis=1) > 1] = "incomplete"
+        whole = clipped
+        moved = np.flatnonzero(np.any(whole != 0, axis=1) & (lost == ""))
+        if len(moved):
+            yb2, snr_b2, fin_b2 = _centred(_cut(mov, r2[moved], c2[moved], patch), sig_b)
+            w2 = weight[moved] * (snr_b2 >= min_texture)
+            lost[moved[~w2.any(axis=1)]] = "textureless"
+            lost[moved[fin_b2 < min_finite - 1e-12]] = "incomplete"
+            fb[moved] = _spectra(yb2)
+            weight[moved] = w2
+        gone = lost != ""
+        status[todo[gone]] = lost[gone]
+        todo, fa, fb, weight, whole = (x[~gone] for x in (todo, fa, fb, weight, whole))
+        if len(todo) == 0:
+            return PatchShifts(centers, shifts, peak, status, patch)
+    else:
+        whole = np.zeros((len(todo), 2), dtype=np.int64)
+    spec, score = _cross(fa, fb, weight, normalization)
+    loc, val = _fine_peak(spec, patch, upsample)
+    disp = whole - loc  # the correlation of fa * conj(fb) peaks at minus the displacement
+    pk = val * score
+    ok = pk >= min_peak
+    peak[todo] = pk
+    shifts[todo[ok]] = disp[ok]
+    status[todo[~ok]] = "unmatched"
+    return PatchShifts(centers, shifts, peak, status, patch)
+
+
+def summarize_shifts(shifts: PatchShifts) -> DriftStats:
+    """:class:`DriftStats` of a :class:`PatchShifts`."""
+    cnt = shifts.counts()
+    lengths = shifts.lengths
+    if lengths.size:
+        med, p95, mx = (float(np.median(lengths)), float(np.percentile(lengths, 95)),
+                        float(lengths.max()))
+        ms = shifts.shifts[shifts.used].mean(axis=0)
+        mean = (float(ms[0]), float(ms[1]))
+    else:
+        med = p95 = mx = None
+        mean = None
+    return DriftStats(median=med, p95=p95, max=mx, mean_shift=mean, patches=cnt["patches"],
+                      used=cnt["used"], incomplete=cnt["incomplete"],
+                      textureless=cnt["textureless"], unmatched=cnt["unmatched"],
+                      patch=shifts.patch)
+
+
+def image_drift(reference: np.ndarray, moving: np.ndarray, **kwargs) -> DriftStats:
+    """Drift of ``moving`` against ``reference`` (px): :func:`patch_shifts` summarised.
+
+    Keyword arguments go to :func:`patch_shifts`.
+    """
+    return summarize_shifts(patch_shifts(reference, moving, **kwargs))
+
+
+def movie_drift(times: Sequence[int], keyframes: Mapping[int, int],
+                image: Callable[[int], np.ndarray], **kwargs) -> dict[int, dict]:
+    """Per frame, the drift of its projection against the previous frame and against its
+    keyframe.
+
+    Parameters
+    ----------
+    times : sequence of int
+        The frames in movie order.
+    keyframes : mapping
+        Frame -> the keyframe it was reached from.
+    image : callable
+        Frame -> its projection (rows, cols) or (channels, rows, cols) (one layer). Called
+        once per frame, in ``times`` order; keyframe images are kept while needed.
+    **kwargs
+        Passed to :func:`patch_shifts`.
+
+    Returns
+    -------
+    dict
+        Frame -> ``{"previous": DriftStats.as_dict() | None, "previous_t": int | None,
+        "keyframe": DriftStats.as_dict() | None, "keyframe_t": int}``; ``None`` for the first
+        frame's previous and for a keyframe against itself.
+    """
+    times = list(times)
+    keys = {int(keyframes[t]) for t in times}
+    needed_until = {k: max((i for i, t in enumerate(times) if keyframes[t] == k), default=-1)
+                    for k in keys}
+    kept: dict[int, np.ndarray] = {}
+    out: dict[int, dict] = {}
+    prev_t, prev_img = None, None
+    for i, t in enumerate(times):  # a loop over frames
+        img = image(t)
+        k = int(keyframes[t])
+        entry: dict = {"previous_t": prev_t, "keyframe_t": k, "previous": None,
+                       "keyframe": None}
+        if prev_img is not None:
+            entry["previous"] = image_drift(prev_img, img, **kwargs).as_dict()
+        if t in keys:
+            kept[t] = img
+        if k != t:
+            if k not in kept:  # a keyframe after its frames (direction backward/both)
+                kept[k] = image(k)
+            entry["keyframe"] = image_drift(kept[k], img, **kwargs).as_dict()
+        out[t] = entry
+        for kk in [kk for kk in kept if needed_until[kk] <= i and kk != t]:
+            del kept[kk]
+        prev_t, prev_img = t, img
+    return out
