@@ -280,3 +280,28 @@ def test_reported_drift_matches_the_ground_truth(tmp_path):
                                                            abs=0.5)
     # the drifts differ enough between frames for the comparison to mean something
     assert true.pairwise_median[0, 3] > 1.5 and true.pairwise_median[0, 2] < 1.0
+
+
+def test_cli_prints_the_drift_of_a_map_that_does_not_follow(tmp_path):
+    """`tissuecarto movie run`: a body of revolution rolls about its long axis under a fixed
+    map (regime fixed): the pattern drifts in the projection, and the summary flags it."""
+    import subprocess
+    import sys
+
+    from tissuecarto.synthetic import Rigid, ellipsoid, synthetic_movie, write_synthetic_movie
+
+    mv = synthetic_movie(shape=ellipsoid((26.0, 15.0, 15.0), subdivisions=4),
+                         deformation=(Rigid(axis=(1.0, 0.0, 0.0), angle=24.0),), n_frames=3,
+                         n_vertices=600, n_spots=60, voxel_size=(1.5, 1.0, 1.0), seed=0)
+    toml = write_synthetic_movie(tmp_path, movie=mv, regime="fixed", grid=128)
+    r = subprocess.run([sys.executable, "-m", "tissuecarto", "movie", "run", str(toml),
+                        "--workers", "1"], check=False, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "out" / "report.json").read_text())
+    key = [f["drift"]["keyframe"] for f in doc["frames"]]
+    # 12 and 24 degrees of roll: 4.2 and 8.5 px in u at grid 128, wherever the map is good
+    assert key[0] is None
+    assert 3.0 < key[1]["median_px"] < 5.5 and 6.5 < key[2]["median_px"] < 10.5
+    assert doc["summary"]["drift"]["flagged"] == [1, 2]
+    assert "drift: 2 frame(s) flagged: 1, 2" in r.stdout

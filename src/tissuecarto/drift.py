@@ -12,7 +12,8 @@ batched FFTs: no Python loop over patches or pixels.
 
 Patches are left out, and counted, when
 
-* part of the patch lies outside the UV layout or the volume in either image (NaN pixels):
+* more than a tenth of the patch (``min_finite``) lies outside the UV layout or the volume in
+  either image (NaN pixels), or its content moves out of the image by more than a pixel:
   ``incomplete``;
 * no channel has texture above the noise in both images (the patch's standard deviation is
   below ``min_texture`` times the image noise, estimated from the finest diagonal Haar wavelet
@@ -260,7 +261,7 @@ def _fine_peak(spec: np.ndarray, p: int, upsample: int) -> tuple[np.ndarray, np.
 
 def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
                  step: int | None = None, upsample: int = 20, min_texture: float = 2.0,
-                 min_peak: float | None = None, min_finite: float = 1.0,
+                 min_peak: float | None = None, min_finite: float = 0.9,
                  normalization: str | None = None, recentre: bool = True) -> PatchShifts:
     """Local shifts of ``moving`` against ``reference`` by correlation on patches.
 
@@ -285,7 +286,9 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
         scores about 0.93, unrelated patches of it 0.35-0.55; a few sparse blobs can match
         unrelated ones better than that, so this catches weak matches, not every wrong one).
     min_finite : float
-        Share of finite pixels a patch needs in both images (default 1: complete patches).
+        Share of finite pixels a patch needs in both images (default 0.9); its holes are
+        filled with the patch mean. The edge of the UV layout does not move with the pattern,
+        so patches with large holes would be pulled towards zero shift.
     normalization : {None, 'phase'}
         None (default): windowed cross-correlation, scored as a correlation coefficient;
         ``'phase'``: phase correlation (the cross-power spectrum normalized to unit modulus).

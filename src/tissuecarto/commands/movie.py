@@ -57,7 +57,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..config import load_config
     from ..errors import ConfigError
     from ..movie import run_movie
-    from ..report import summarize
+    from ..report import drift_summary, summarize
 
     cfg = load_config(args.toml)
     if args.output:
@@ -75,6 +75,8 @@ def _run(args: argparse.Namespace) -> int:
               f"{_f(s['fidelity_p95_um']['wrapped_to_target'])} / "
               f"{_f(s['fidelity_p95_um']['target_to_wrapped'])} µm (wrapped->target / "
               f"target->wrapped); flipped UV triangles {s['flipped_uv_total']}")
+        for line in drift_summary(res.frames):  # empty without a report
+            print(line)
         out = res.output
         print(f"outputs in {out}: movie.tif, movie.ome.zarr, projections/, meshes/"
               + (", report.html" if not args.no_report else ""))
