@@ -10,7 +10,15 @@ are compared with the ground truth:
   the spots where the keyframe's UV map is well conditioned (``well_mapped``: UV scale within
   2x the median, i.e. away from the poles of the cylindrical map, where one µm spans many
   pixels);
-* correspondence error: distance in µm between each wrapped vertex and its material point.
+* correspondence error: distance in µm between each wrapped vertex and its material point;
+* reported vs true drift per frame: the report's image-based drift (report.json ``drift``,
+  median of the patch shifts of the projection, :mod:`tissuecarto.drift`) against the previous
+  frame and the keyframe, beside the true drift of the spots over the same pair of frames
+  (median over spots, all and well-mapped). The two are medians over different samples: the
+  report's over patches spread evenly in UV (where the projection has texture and no holes),
+  the truth's over spots spread evenly on the surface, so where the drift varies over the map
+  (largest near the poles of the map, where the UV scale is large) they can differ by more
+  than the measurement error.
 
 Usage: ``python benchmarks/bench_movie.py [--frames 10] [--workers 2] [--cases a,b]
 [--seeds 0,1,2]``.
@@ -72,6 +80,21 @@ def run_case(name: str, frames: int, workers: int, grid: int, folder: Path,
     d_ok = uv_drift(wrapped, mv, grid, material=sel, periodic=(True, False))
     err = correspondence_error(wrapped, mv)
     regimes = sorted({f["regime"] for f in res.frames})
+    key_t = cfg.times.index(res.frames[0]["keyframe"]) if res.frames else 0
+    per_frame = []
+    for i, f in enumerate(res.frames):  # reported (report.json) vs true drift, per frame
+        d = f.get("drift") or {}
+        row = {"t": f["t"]}
+        for kind, j in (("previous", i - 1), ("keyframe", key_t)):
+            rep = d.get(kind) or {}
+            row[kind] = {"reported_median_px": rep.get("median_px"),
+                         "reported_max_px": rep.get("max_px"),
+                         "true_median_px": float(d_all.pairwise_median[j, i])
+                         if j >= 0 and j != i else None,
+                         "true_median_well_mapped_px": float(d_ok.pairwise_median[j, i])
+                         if j >= 0 and j != i else None}
+        row["flagged"] = bool(d.get("flagged"))
+        per_frame.append(row)
     fid = max(max(f["fidelity"]["wrapped_to_target"]["p95"],
                   f["fidelity"]["target_to_wrapped"]["p95"]) for f in res.frames)
     return {
@@ -84,11 +107,16 @@ def run_case(name: str, frames: int, workers: int, grid: int, folder: Path,
                         "median_last_frame": float(np.median(err[-1]))},
         "fidelity_p95_worst_um": fid,
         "flipped_uv": int(sum(f["flipped_uv"] for f in res.frames)),
+        "drift_per_frame": per_frame,
         "seconds": {"generate": t_gen, "run": t_run,
                     "wrap_sum": float(sum(f["timings"]["wrap"] or 0 for f in res.frames)),
                     "project_sum": float(sum(f["timings"]["project"] or 0
                                              for f in res.frames))},
     }
+
+
+def _f(x) -> str:
+    return "  –  " if x is None else f"{x:5.2f}"
 
 
 def main() -> None:
@@ -123,6 +151,16 @@ def main() -> None:
                   f"{r['flipped_uv']}; seconds: generate {r['seconds']['generate']:.1f}, run "
                   f"{r['seconds']['run']:.1f} (wrap {r['seconds']['wrap_sum']:.1f}, project "
                   f"{r['seconds']['project_sum']:.1f})", flush=True)
+            print("    drift per frame, px: reported (median of patch shifts; max) / true "
+                  "(median over all spots; well-mapped spots)")
+            for row in r["drift_per_frame"]:
+                print(f"      t={row['t']:<3d}" + "   ".join(
+                    f"vs {kind[:4]}: {_f(row[kind]['reported_median_px'])} "
+                    f"(max {_f(row[kind]['reported_max_px'])}) / "
+                    f"{_f(row[kind]['true_median_px'])}; "
+                    f"{_f(row[kind]['true_median_well_mapped_px'])}"
+                    for kind in ("previous", "keyframe"))
+                    + ("   FLAGGED" if row["flagged"] else ""), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
 

@@ -117,6 +117,22 @@ def test_channels_are_combined_and_a_flat_channel_ignored():
     assert np.median(ps.shifts, axis=0) == pytest.approx((0.8, 1.2), abs=0.06)
 
 
+def test_smoothing_outvotes_a_wrong_patch():
+    from tissuecarto.drift import PatchShifts, summarize_shifts
+
+    shifts = np.tile([0.3, -0.4], (25, 1))  # a uniform 0.5 px drift on 5 x 5 patches
+    shifts[12] = (4.0, 3.0)  # one patch matched the wrong place
+    status = np.full(25, "used", dtype="<U11")
+    status[0] = "textureless"
+    shifts[0] = np.nan
+    ps = PatchShifts(np.zeros((25, 2)), shifts, np.ones(25), status, 32, (5, 5))
+    assert np.allclose(ps.smoothed()[1:], (0.3, -0.4)) and np.isnan(ps.smoothed()[0]).all()
+    s = summarize_shifts(ps)
+    assert s.median == pytest.approx(0.5) and s.max == pytest.approx(0.5)
+    assert s.raw_max == pytest.approx(5.0) and s.used == 24 and s.textureless == 1
+    assert summarize_shifts(ps, smooth=False).max == pytest.approx(5.0)
+
+
 def test_noise_sigma_ignores_smooth_signal_and_stripes():
     rng = np.random.default_rng(7)
     y, x = np.mgrid[:128, :128]
@@ -198,9 +214,9 @@ def test_report_records_plots_and_flags_drift(tmp_path):
         d = fr[t]["drift"]
         assert d["keyframe"]["median_px"] == pytest.approx(cols[t], abs=0.06)
         assert d["previous"]["median_px"] == pytest.approx(cols[t] - cols[t - 1], abs=0.06)
-        # 4 x 4 patches of 32 px, step 32; at 2.1 px the right column's content leaves
-        assert d["keyframe"]["patches"] == 16
-        assert d["keyframe"]["used"] == (12 if t == 3 else 16)
+        # 7 x 7 patches of 32 px, step 16; at 2.1 px the right column's content leaves
+        assert d["keyframe"]["patches"] == 49
+        assert d["keyframe"]["used"] == (42 if t == 3 else 49)
     # frame 3: 2.1 px from the keyframe and 1.5 px from frame 2, over the 1 px median limit
     assert [f["t"] for f in flagged_frames(run.frames)] == [3]
     assert doc["summary"]["drift"] == {"thresholds_px": {"median": 1.0, "max": 3.0},

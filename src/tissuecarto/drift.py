@@ -22,8 +22,11 @@ Patches are left out, and counted, when
 * the correlation peak is too weak to trust (below ``min_peak``): ``unmatched``.
 
 :func:`image_drift` summarises the shift lengths (px) of the patches used as median, p95 and
-max; :func:`movie_drift` does so for every frame of a movie against its previous frame and
-against its keyframe.
+max, after a 3 x 3 median over neighbouring patches: a map's drift varies smoothly over the
+map, while single patches can match the wrong place (noise, repeating texture, or stripes,
+which leave the shift along them open), and each patch's measurement error would otherwise
+add to the length of a small drift. :func:`movie_drift` does so for every frame of a movie
+against its previous frame and against its keyframe.
 """
 
 from __future__ import annotations
@@ -49,11 +52,13 @@ class PatchShifts:
         Displacement (rows, cols) in pixels of the pattern from the reference image to the
         moving image (``moving(x) ≈ reference(x - shift)``); NaN for patches left out.
     peak : (n,) float64
-        Phase-correlation peak height (1: identical up to the shift; noise ~ 3 / patch).
+        Correlation peak score (1: identical up to the shift); NaN where not measured.
     status : (n,) <U11
         ``"used"``, ``"incomplete"``, ``"textureless"`` or ``"unmatched"``.
     patch : int
         Patch side in pixels.
+    grid_shape : (int, int)
+        Patches per column and per row (``n = rows * cols``, row-major).
     """
 
     centers: np.ndarray
@@ -61,6 +66,30 @@ class PatchShifts:
     peak: np.ndarray
     status: np.ndarray
     patch: int
+    grid_shape: tuple[int, int] = (0, 0)
+
+    def smoothed(self) -> np.ndarray:
+        """(n, 2) shifts after a 3 x 3 median over the neighbouring used patches (per
+        component; NaN for patches left out).
+
+        A map's drift varies smoothly from patch to patch; a single patch that matched the
+        wrong place (noise, a texture that repeats, or stripes along one direction only,
+        which leave the shift along them open) stands out from its neighbours and is
+        outvoted."""
+        from numpy.lib.stride_tricks import sliding_window_view
+
+        nr, nc = self.grid_shape
+        if nr * nc != len(self.shifts) or not len(self.shifts):
+            return self.shifts.copy()
+        f = np.where(self.used[:, None], self.shifts, np.nan).reshape(nr, nc, 2)
+        pad = np.pad(f, ((1, 1), (1, 1), (0, 0)), constant_values=np.nan)
+        win = sliding_window_view(pad, (3, 3), axis=(0, 1)).reshape(nr, nc, 2, 9)
+        out = np.full((nr * nc, 2), np.nan)
+        used = self.used
+        if used.any():
+            with np.errstate(all="ignore"):
+                out[used] = np.nanmedian(win.reshape(nr * nc, 2, 9)[used], axis=-1)
+        return out
 
     @property
     def used(self) -> np.ndarray:
@@ -87,18 +116,26 @@ class DriftStats:
     Attributes
     ----------
     median, p95, max : float or None
-        Of the shift lengths of the used patches (None when no patch could be used).
+        Of the shift lengths of the used patches, after the 3 x 3 median over neighbouring
+        patches (:meth:`PatchShifts.smoothed`) unless ``smoothed`` is False (None when no
+        patch could be used).
+    raw_median, raw_max : float or None
+        The same of the patches' own shifts. Each patch's measurement error adds to its
+        length, so these read higher than the drift where it is small.
     mean_shift : (float, float) or None
         Mean displacement (rows, cols) px: a uniform slide of the map shows here.
     patches, used, incomplete, textureless, unmatched : int
         Patch counts.
     patch : int
         Patch side in pixels.
+    smoothed : bool
     """
 
     median: float | None
     p95: float | None
     max: float | None
+    raw_median: float | None
+    raw_max: float | None
     mean_shift: tuple[float, float] | None
     patches: int
     used: int
@@ -106,13 +143,15 @@ class DriftStats:
     textureless: int
     unmatched: int
     patch: int
+    smoothed: bool = True
 
     def as_dict(self) -> dict:
         return {"median_px": self.median, "p95_px": self.p95, "max_px": self.max,
+                "raw_median_px": self.raw_median, "raw_max_px": self.raw_max,
                 "mean_shift_px": None if self.mean_shift is None else list(self.mean_shift),
                 "patches": self.patches, "used": self.used, "incomplete": self.incomplete,
                 "textureless": self.textureless, "unmatched": self.unmatched,
-                "patch_px": self.patch}
+                "patch_px": self.patch, "smoothed": self.smoothed}
 
 
 def _as_cyx(image: np.ndarray, name: str) -> np.ndarray:
@@ -325,6 +364,7 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
     _c, h, w = ref.shape
     rr, cc = np.meshgrid(_patch_starts(h, patch, step), _patch_starts(w, patch, step),
                          indexing="ij")
+    grid_shape = (int(rr.shape[0]), int(rr.shape[1]))
     rr, cc = rr.ravel(), cc.ravel()
     n = len(rr)
     centers = np.column_stack([rr + (patch - 1) / 2.0, cc + (patch - 1) / 2.0])
@@ -332,7 +372,7 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
     peak = np.full(n, np.nan)
     status = np.full(n, "used", dtype="<U11")
     if n == 0:
-        return PatchShifts(centers, shifts, peak, status, patch)
+        return PatchShifts(centers, shifts, peak, status, patch, grid_shape)
 
     def sigma(img):
         s = noise_sigma(img)
@@ -347,7 +387,7 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
     status[complete & ~textured.any(axis=1)] = "textureless"
     todo = np.flatnonzero(status == "used")
     if len(todo) == 0:
-        return PatchShifts(centers, shifts, peak, status, patch)
+        return PatchShifts(centers, shifts, peak, status, patch, grid_shape)
     weight = textured[todo].astype(np.float64)
     fa, fb = _spectra(ya[todo]), _spectra(yb[todo])
     if recentre:
@@ -375,7 +415,7 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
         status[todo[gone]] = lost[gone]
         todo, fa, fb, weight, whole = (x[~gone] for x in (todo, fa, fb, weight, whole))
         if len(todo) == 0:
-            return PatchShifts(centers, shifts, peak, status, patch)
+            return PatchShifts(centers, shifts, peak, status, patch, grid_shape)
     else:
         whole = np.zeros((len(todo), 2), dtype=np.int64)
     spec, score = _cross(fa, fb, weight, normalization)
@@ -386,33 +426,41 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
     peak[todo] = pk
     shifts[todo[ok]] = disp[ok]
     status[todo[~ok]] = "unmatched"
-    return PatchShifts(centers, shifts, peak, status, patch)
+    return PatchShifts(centers, shifts, peak, status, patch, grid_shape)
 
 
-def summarize_shifts(shifts: PatchShifts) -> DriftStats:
-    """:class:`DriftStats` of a :class:`PatchShifts`."""
+def summarize_shifts(shifts: PatchShifts, *, smooth: bool = True) -> DriftStats:
+    """:class:`DriftStats` of a :class:`PatchShifts`: median, p95 and max of the shift
+    lengths of the used patches, of the 3 x 3 median field (:meth:`PatchShifts.smoothed`)
+    when ``smooth`` (default), else of the patches' own shifts."""
     cnt = shifts.counts()
-    lengths = shifts.lengths
+    used = shifts.used
+    raw = np.linalg.norm(shifts.shifts[used], axis=1)
+    field = shifts.smoothed()[used] if smooth else shifts.shifts[used]
+    lengths = np.linalg.norm(field, axis=1)
     if lengths.size:
         med, p95, mx = (float(np.median(lengths)), float(np.percentile(lengths, 95)),
                         float(lengths.max()))
-        ms = shifts.shifts[shifts.used].mean(axis=0)
+        raw_med, raw_max = float(np.median(raw)), float(raw.max())
+        ms = shifts.shifts[used].mean(axis=0)
         mean = (float(ms[0]), float(ms[1]))
     else:
-        med = p95 = mx = None
+        med = p95 = mx = raw_med = raw_max = None
         mean = None
-    return DriftStats(median=med, p95=p95, max=mx, mean_shift=mean, patches=cnt["patches"],
-                      used=cnt["used"], incomplete=cnt["incomplete"],
-                      textureless=cnt["textureless"], unmatched=cnt["unmatched"],
-                      patch=shifts.patch)
+    return DriftStats(median=med, p95=p95, max=mx, raw_median=raw_med, raw_max=raw_max,
+                      mean_shift=mean, patches=cnt["patches"], used=cnt["used"],
+                      incomplete=cnt["incomplete"], textureless=cnt["textureless"],
+                      unmatched=cnt["unmatched"], patch=shifts.patch, smoothed=bool(smooth))
 
 
-def image_drift(reference: np.ndarray, moving: np.ndarray, **kwargs) -> DriftStats:
-    """Drift of ``moving`` against ``reference`` (px): :func:`patch_shifts` summarised.
+def image_drift(reference: np.ndarray, moving: np.ndarray, *, smooth: bool = True,
+                **kwargs) -> DriftStats:
+    """Drift of ``moving`` against ``reference`` (px): :func:`patch_shifts` summarised by
+    :func:`summarize_shifts`.
 
-    Keyword arguments go to :func:`patch_shifts`.
+    Other keyword arguments go to :func:`patch_shifts`.
     """
-    return summarize_shifts(patch_shifts(reference, moving, **kwargs))
+    return summarize_shifts(patch_shifts(reference, moving, **kwargs), smooth=smooth)
 
 
 def movie_drift(times: Sequence[int], keyframes: Mapping[int, int],
@@ -430,7 +478,7 @@ def movie_drift(times: Sequence[int], keyframes: Mapping[int, int],
         Frame -> its projection (rows, cols) or (channels, rows, cols) (one layer). Called
         once per frame, in ``times`` order; keyframe images are kept while needed.
     **kwargs
-        Passed to :func:`patch_shifts`.
+        Passed to :func:`image_drift` (``smooth``) and :func:`patch_shifts`.
 
     Returns
     -------

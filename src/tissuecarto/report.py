@@ -23,6 +23,7 @@ __all__ = [
     "DRIFT_MAX_PX",
     "DRIFT_MEDIAN_PX",
     "DriftWarning",
+    "default_drift_options",
     "drift_summary",
     "flagged_frames",
     "frame_drift",
@@ -218,8 +219,7 @@ def write_report(run, cfg=None, extra: dict | None = None, *,
         A frame is flagged when the median or the max of its patch shifts, against the
         previous frame or against its keyframe, is over these (px).
     drift_options : dict, optional
-        Passed to :func:`tissuecarto.drift.patch_shifts` (default: 32 px patches, not
-        overlapping).
+        Passed to :func:`tissuecarto.drift.patch_shifts` (default: :func:`default_drift_options`).
 
     Returns
     -------
@@ -306,7 +306,14 @@ def _fmt(x) -> str:
 
 
 # ------------------------------------------------------------------------------------ drift
-_DRIFT_OPTIONS = {"patch": 32, "step": 32}
+
+
+def default_drift_options(grid: int) -> dict:
+    """The report's default :func:`tissuecarto.drift.patch_shifts` options for a projection
+    grid: patches of 32 px up to grid 256, else of grid / 8 px (64 at 512: more texture per
+    patch, half the per-patch error on the synthetic movies), overlapping by half."""
+    patch = 32 if grid <= 256 else int(grid // 8) // 2 * 2
+    return {"patch": patch, "step": patch // 2}
 
 
 def _check_threshold(x, name: str) -> float:
@@ -358,7 +365,9 @@ def frame_drift(out, frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
         ``drift["reasons"]`` says which.
     layer : int, optional
     options : dict, optional
-        Passed to :func:`tissuecarto.drift.patch_shifts` (default 32 px patches, step 32).
+        Passed to :func:`tissuecarto.drift.image_drift` and
+        :func:`tissuecarto.drift.patch_shifts`; unset keys from
+        :func:`default_drift_options`.
 
     Returns
     -------
@@ -370,16 +379,23 @@ def frame_drift(out, frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
     from .drift import movie_drift
 
     out = Path(out)
-    opts = dict(_DRIFT_OPTIONS, **(options or {}))
     times = [int(f["t"]) for f in frames]
     keys = {t: int(f["keyframe"]) if f.get("keyframe") is not None else t
             for t, f in zip(times, frames)}
 
+    first: dict[int, np.ndarray] = {}
+
     def image(t: int) -> np.ndarray:
+        if t in first:
+            return first.pop(t)
         stack = _read_frame_projection(out, t)
         return stack[stack.shape[0] // 2 if layer is None else layer]
 
     try:
+        if times:
+            first[times[0]] = image(times[0])
+            grid = first[times[0]].shape[-1]
+        opts = dict(default_drift_options(grid) if times else {}, **(options or {}))
         res = movie_drift(times, keys, image, **opts)
     except (OSError, ValueError) as exc:
         warnings.warn(f"report: drift not measured ({exc})", DriftWarning, stacklevel=2)
