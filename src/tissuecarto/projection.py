@@ -53,9 +53,13 @@ from .io.volumes import Volume
 from .mesh import Mesh
 
 __all__ = [
+    "ExtentCheck",
     "FlippedUVWarning",
     "Projection",
+    "ProjectionCoverageWarning",
     "UVRaster",
+    "check_extent",
+    "coverage",
     "cross_section",
     "image_to_vertex_field",
     "project",
@@ -556,6 +560,10 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
     -----
     FlippedUVWarning
         With the number of flipped or degenerate UV triangles, when there are any.
+    ProjectionCoverageWarning
+        When more than 1 % of the surface lies outside the volume, with the share and, where
+        one fits, the reading of the mesh that would fit (voxel units, the axis order): see
+        :func:`check_extent`.
     """
     vol = _as_volume(volume, resolution)
     offs = np.atleast_1d(np.asarray(offsets, dtype=np.float64))
@@ -574,6 +582,9 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
             f"mesh {mesh.name!r}: {raster.n_flipped} flipped or degenerate UV triangle(s); "
             f"those parts of the map fold over (repair with tissuecarto.uv)",
             FlippedUVWarning, stacklevel=2)
+    extent = check_extent(mesh, vol)
+    for msg in extent.messages():
+        warnings.warn(msg, ProjectionCoverageWarning, stacklevel=2)
 
     n_c, n_l = vol.n_channels, len(offs)
     npx = grid * grid
@@ -640,6 +651,7 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
         "mesh": mesh.name, "n_vertices": mesh.n_vertices, "n_faces": mesh.n_faces,
         "volume": vol.name, "volume_shape": list(vol.shape), "origin": list(vol.origin),
         "n_flipped_uv": raster.n_flipped, "margin": float(margin) if own_raster else None,
+        "outside_volume_fraction": extent.outside_fraction,
         "normals_from": "file" if mesh.normals is not None
         else "vertex", "grid": grid,
     }
@@ -879,3 +891,165 @@ def cross_section(mesh: Mesh, volume: Volume, axis: int, index: int, width: floa
     pts = vox[near][:, keep]
     nrm = (mesh.vertex_normals[near] / vs)[:, keep]
     return image, pts, nrm
+
+
+# ----------------------------------------------------------------------------- coverage
+class ProjectionCoverageWarning(UserWarning):
+    """A share of the surface lies outside the volume (its pixels are NaN), or the mesh's
+    extent does not match the volume's; the message says how much, and which reading of the
+    mesh (voxel units, another axis order) would fit."""
+
+
+_AXES = ("z", "y", "x")
+
+
+@dataclass(frozen=True)
+class ExtentCheck:
+    """How a mesh's surface sits in a volume's extent (see :func:`check_extent`).
+
+    Attributes
+    ----------
+    outside_fraction : float
+        Share of the surface area (faces by their centroid) outside the volume's sampled
+        extent (voxel centres ``origin + [0, shape - 1] * voxel_size``, µm).
+    mesh_box, volume_box : (2, 3) float64
+        Lower and upper corners (µm, axes z, y, x) of the mesh's bounding box and of the
+        volume's extent.
+    candidates : list of dict
+        Other readings of the mesh coordinates that put more of the surface inside, best
+        first: ``{"voxel_units": bool, "permutation": (3,) int, "outside_fraction": float}``;
+        ``permutation`` p reads mesh column ``p[i]`` as volume axis i.
+    tolerance : float
+        The share outside above which :meth:`messages` warns.
+    """
+
+    outside_fraction: float
+    mesh_box: np.ndarray
+    volume_box: np.ndarray
+    candidates: list
+    tolerance: float
+    mesh_name: str | None = None
+    voxel_size: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+    @property
+    def best(self) -> dict | None:
+        """The reading that fits best, if it fits (outside share within the tolerance)."""
+        if self.candidates and self.candidates[0]["outside_fraction"] <= self.tolerance:
+            return self.candidates[0]
+        return None
+
+    def messages(self) -> list[str]:
+        """Plain-language warnings (empty when the surface lies inside the volume)."""
+        if self.outside_fraction <= self.tolerance:
+            return []
+
+        def box(b):
+            return ", ".join(f"{a} {lo:.4g}..{hi:.4g}" for a, lo, hi in zip(_AXES, *b))
+
+        name = f"mesh {self.mesh_name!r}" if self.mesh_name else "the mesh"
+        msg = (f"{100 * self.outside_fraction:.1f}% of the surface of {name} lies outside the "
+               f"volume, and its pixels are NaN (mesh box µm: {box(self.mesh_box)}; volume "
+               f"extent µm: {box(self.volume_box)})")
+        best = self.best
+        if best is None:
+            return [msg + "; check the voxel size and the axis order"]
+        how = []
+        if best["voxel_units"]:
+            vs = ", ".join(f"{v:g}" for v in self.voxel_size)
+            how.append(f"its coordinates are in voxels rather than µm (multiply them by the "
+                       f"voxel size ({vs}) µm, z, y, x)")
+        p = tuple(int(i) for i in best["permutation"])
+        if p != (0, 1, 2):
+            cols = ", ".join(_AXES[p.index(i)] for i in range(3))
+            how.append(f"its axes are in the order ({cols}) rather than (z, y, x) (mesh "
+                       f"columns {list(p)} as volume axes z, y, x: vertices[:, {list(p)}], or "
+                       f"reorder the volume's axes)")
+        return [msg + f"; {100 * best['outside_fraction']:.1f}% would lie outside if "
+                + " and ".join(how)]
+
+
+def _outside_share(points: np.ndarray, weights: np.ndarray, lo: np.ndarray,
+                   hi: np.ndarray) -> float:
+    eps = 1e-9 * np.maximum(np.abs(hi - lo), 1.0)
+    out = np.any((points < lo - eps) | (points > hi + eps), axis=1)
+    total = weights.sum()
+    return float(weights[out].sum() / total) if total > 0 else float(out.mean())
+
+
+def check_extent(mesh: Mesh, volume: Volume, *, tolerance: float = 0.01) -> ExtentCheck:
+    """Where a mesh's surface lies relative to a volume, and which reading of the mesh fits.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Surface in µm, columns in the volume's axis order (z, y, x).
+    volume : Volume
+    tolerance : float
+        Share of the surface allowed outside before the readings are searched and
+        :meth:`ExtentCheck.messages` warns (default 1 %).
+
+    Returns
+    -------
+    ExtentCheck
+        With, when more than ``tolerance`` lies outside, the readings (voxel units and/or
+        the 5 other axis orders) that put more of the surface inside, best first.
+    """
+    vs = np.asarray(volume.voxel_size, dtype=np.float64)
+    origin = np.asarray(volume.origin, dtype=np.float64)
+    lo = origin
+    hi = origin + (np.asarray(volume.shape, dtype=np.float64) - 1.0) * vs
+    used = mesh.faces
+    if len(used):
+        pts = mesh.vertices[used].mean(axis=1)
+        wts = mesh.face_areas
+        verts = mesh.vertices[np.unique(used)]
+    else:
+        pts = verts = mesh.vertices
+        wts = np.ones(len(pts))
+    mesh_box = (np.stack([verts.min(axis=0), verts.max(axis=0)]) if len(verts)
+                else np.zeros((2, 3)))
+    frac = _outside_share(pts, wts, lo, hi) if len(pts) else 0.0
+    candidates = []
+    if frac > tolerance and len(pts):
+        # (voxel units are no other reading where voxels are 1 µm from the origin)
+        same = bool(np.allclose(vs, 1.0) and np.allclose(origin, 0.0))
+        for vox in (False,) if same else (False, True):
+            for perm in itertools.permutations(range(3)):
+                if not vox and perm == (0, 1, 2):
+                    continue
+                q = pts[:, list(perm)]
+                if vox:
+                    q = origin + q * vs
+                f = _outside_share(q, wts, lo, hi)
+                if f < frac:
+                    candidates.append({"voxel_units": vox, "permutation": list(perm),
+                                       "outside_fraction": f})
+        # best first; among equal fits the simplest reading (fewest changes)
+        candidates.sort(key=lambda c: (round(c["outside_fraction"], 6),
+                                       int(c["voxel_units"])
+                                       + sum(i != j for i, j in enumerate(c["permutation"]))))
+    return ExtentCheck(outside_fraction=frac, mesh_box=mesh_box, volume_box=np.stack([lo, hi]),
+                       candidates=candidates, tolerance=float(tolerance), mesh_name=mesh.name,
+                       voxel_size=tuple(float(v) for v in vs))
+
+
+def coverage(projection: Projection) -> dict:
+    """Pixel counts of a projection: the grid, the UV layout, and the pixels with data.
+
+    Returns
+    -------
+    dict
+        ``grid_pixels``; ``layout_pixels`` (covered by the UV layout); ``finite_pixels``
+        (finite in every channel and layer: what the projection shows) and
+        ``finite_fraction`` (of the grid); ``layout_fraction``; ``outside_volume_pixels``
+        (in the layout, NaN in some channel or layer: the surface or its layers left the
+        volume).
+    """
+    n = int(projection.mask.size)
+    layout = int(np.count_nonzero(projection.mask))
+    fin = np.isfinite(projection.data).all(axis=(0, 1)) & projection.mask
+    k = int(np.count_nonzero(fin))
+    return {"grid_pixels": n, "layout_pixels": layout, "finite_pixels": k,
+            "finite_fraction": k / n if n else 0.0,
+            "layout_fraction": layout / n if n else 0.0,
+            "outside_volume_pixels": layout - k}

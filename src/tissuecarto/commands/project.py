@@ -52,7 +52,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..io import read_mesh
     from ..io.outputs import write_projection
     from ..io.volumes import normalize_quantiles, read_volume
-    from ..projection import FlippedUVWarning, project
+    from ..projection import FlippedUVWarning, ProjectionCoverageWarning, coverage, project
 
     if args.grid < 2:
         raise ConfigError(f"--grid must be >= 2, got {args.grid}")
@@ -84,7 +84,9 @@ def _run(args: argparse.Namespace) -> int:
                        margin=args.margin, progress=bar.update)
     n_flip = int(proj.params.get("n_flipped_uv", 0))
     for w in caught:
-        if not issubclass(w.category, FlippedUVWarning):
+        if issubclass(w.category, ProjectionCoverageWarning):  # a user's problem: one line
+            print(f"tissuecarto project: warning: {w.message}", file=sys.stderr)
+        elif not issubclass(w.category, FlippedUVWarning):
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     prefix = Path(args.out) / (args.prefix or Path(args.mesh).stem)
     extra = {"command": "project", "mesh": args.mesh, "image": args.image}
@@ -93,11 +95,14 @@ def _run(args: argparse.Namespace) -> int:
         extra["normalize_limits"] = limits.tolist()
     paths = write_projection(proj, prefix, extra=extra)
     if not args.quiet:
-        covered = int(proj.mask.sum())
+        cov = coverage(proj)  # pixels with data in every channel and layer, not the layout
         flip = f", {n_flip} flipped UV triangles" if n_flip else ""
+        lost = (f"; {cov['outside_volume_pixels']} of the layout's {cov['layout_pixels']} "
+                f"outside the volume" if cov["outside_volume_pixels"] else "")
         print(f"projected {Path(args.image).name} on {Path(args.mesh).name}: "
               f"{proj.n_channels} channel(s) x {proj.n_layers} layer(s), {args.grid}x{args.grid} "
-              f"grid, {covered} pixels ({100 * covered / args.grid ** 2:.1f}%){flip} in "
+              f"grid, {cov['finite_pixels']} pixels with data "
+              f"({100 * cov['finite_fraction']:.1f}%{lost}){flip} in "
               f"{time.perf_counter() - t0:.2f} s -> {paths['projection']}")
     elif n_flip:
         print(f"warning: {n_flip} flipped UV triangles", file=sys.stderr)
