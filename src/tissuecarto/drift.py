@@ -35,6 +35,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import fft as scipy_fft  # batched small FFTs: several times numpy's speed
 
 __all__ = ["DriftStats", "PatchShifts", "image_drift", "movie_drift", "noise_sigma",
            "patch_shifts", "summarize_shifts"]
@@ -155,7 +156,7 @@ class DriftStats:
 
 
 def _as_cyx(image: np.ndarray, name: str) -> np.ndarray:
-    arr = np.asarray(image, dtype=np.float64)
+    arr = np.asarray(image, dtype=np.float32)  # float32 FFTs: half the memory traffic
     if arr.ndim == 2:
         arr = arr[None]
     if arr.ndim != 3:
@@ -221,7 +222,8 @@ def _upsampled_corr(spec: np.ndarray, up: int, region: int, offsets: np.ndarray)
     x_c = (grid[None, :] - offsets[:, 1, None]) / up
     row = np.exp((2j * np.pi / p) * x_r[:, :, None] * fr[None, None, :])  # (n, region, p)
     col = np.exp((2j * np.pi / p) * x_c[:, :, None] * fc[None, None, :]) * mult  # (n, reg, q)
-    return np.matmul(np.matmul(row, spec), col.transpose(0, 2, 1)).real
+    row, col = row.astype(spec.dtype), col.astype(spec.dtype)
+    return np.matmul(np.matmul(row, spec), col.transpose(0, 2, 1)).real.astype(np.float64)
 
 
 def _cut(img: np.ndarray, rows: np.ndarray, cols: np.ndarray, patch: int) -> np.ndarray:
@@ -236,20 +238,28 @@ def _centred(x: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     """Patches (n, c, p, p) with NaN holes set to the patch mean, the mean removed and scaled
     by the channel noise; with their standard deviation in noise units (n, c) and their
     finite share (n,) (all channels)."""
+    p2 = x.shape[2] * x.shape[3]
     fin = np.isfinite(x)
-    cnt = np.maximum(fin.sum(axis=(2, 3)), 1)
-    mean = np.where(fin, x, 0.0).sum(axis=(2, 3)) / cnt
-    y = np.where(fin, x - mean[..., None, None], 0.0)
-    std = np.sqrt((y * y).sum(axis=(2, 3)) / cnt)
-    return (y / sigma[None, :, None, None], std / sigma[None, :],
-            fin.all(axis=1).mean(axis=(1, 2)))
+    if fin.all():  # the usual case: no holes
+        y = x - x.mean(axis=(2, 3), keepdims=True)
+        cnt = np.full(x.shape[:2], float(p2))
+        share = np.ones(len(x))
+    else:
+        cnt = np.maximum(fin.sum(axis=(2, 3)), 1)
+        y = np.where(fin, x, 0.0)
+        y -= (y.sum(axis=(2, 3)) / cnt)[..., None, None]
+        y[~fin] = 0.0
+        share = fin.all(axis=1).sum(axis=(1, 2)) / p2
+    std = np.sqrt(np.einsum("ncij,ncij->nc", y, y) / cnt)
+    y *= (1.0 / sigma).astype(y.dtype)[None, :, None, None]
+    return y, std / sigma[None, :], share
 
 
 def _spectra(y: np.ndarray) -> np.ndarray:
     """Half spectra (``rfft2``) of Hann-windowed patches (n, c, p, p)."""
     p = y.shape[-1]
-    hann = np.hanning(p + 2)[1:-1]
-    return np.fft.rfft2(y * np.outer(hann, hann))
+    hann = np.hanning(p + 2)[1:-1].astype(y.dtype)
+    return scipy_fft.rfft2(y * np.outer(hann, hann))
 
 
 def _cross(fa: np.ndarray, fb: np.ndarray, weight: np.ndarray, normalization: str | None
@@ -258,7 +268,7 @@ def _cross(fa: np.ndarray, fb: np.ndarray, weight: np.ndarray, normalization: st
     channels combined with ``weight`` (k, c), and the factor (k,) that turns its correlation
     peak into a score (1: a perfect match)."""
     p = fa.shape[2]
-    w = weight[:, :, None, None]
+    w = weight[:, :, None, None].astype(np.float32)
     cross = (fa * np.conj(fb) * w).sum(axis=1)
     if normalization == "phase":
         mag = np.abs(cross)
@@ -269,15 +279,15 @@ def _cross(fa: np.ndarray, fb: np.ndarray, weight: np.ndarray, normalization: st
     mult[0] = 1.0
     if p % 2 == 0:
         mult[-1] = 1.0
-    ea = (np.abs(fa) ** 2 * w * mult).sum(axis=(1, 2, 3))
-    eb = (np.abs(fb) ** 2 * w * mult).sum(axis=(1, 2, 3))
+    ea = (np.abs(fa) ** 2 * w * mult).sum(axis=(1, 2, 3), dtype=np.float64)
+    eb = (np.abs(fb) ** 2 * w * mult).sum(axis=(1, 2, 3), dtype=np.float64)
     return cross, 1.0 / np.sqrt(np.maximum(ea * eb, 1e-300))
 
 
 def _coarse_peak(spec: np.ndarray, p: int) -> tuple[np.ndarray, np.ndarray]:
     """Integer correlation peak (k, 2) (signed) of half spectra (k, p, q) and its value."""
     k = len(spec)
-    corr = np.fft.irfft2(spec, s=(p, p)).reshape(k, -1) * (p * p)
+    corr = scipy_fft.irfft2(spec, s=(p, p)).reshape(k, -1) * (p * p)
     best = corr.argmax(axis=1)
     loc = np.column_stack(np.unravel_index(best, (p, p))).astype(np.float64)
     return np.where(loc > p // 2, loc - p, loc), corr[np.arange(k), best]
