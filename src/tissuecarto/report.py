@@ -465,6 +465,8 @@ def plot_drift(frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
     """PNG of each frame's drift (px): median, p95 and max of its patch shifts against the
     previous frame (left) and against its keyframe (right), with the flag thresholds;
     flagged frames are marked."""
+    from matplotlib.ticker import MaxNLocator
+
     t = np.array([f["t"] for f in frames])
     fig = _figure(10, 3.4)
     axs = fig.subplots(1, 2, sharey=True)
@@ -475,10 +477,14 @@ def plot_drift(frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
         ax.axhline(median_px, color="C0", ls=":", lw=1, label=f"median limit {median_px:g}")
         ax.axhline(max_px, color="C3", ls=":", lw=1, label=f"max limit {max_px:g}")
         flag = [f["t"] for f in flagged_frames(frames)]
-        for ft in flag:
-            ax.axvspan(ft - 0.4, ft + 0.4, color="red", alpha=0.12, lw=0)
-        ax.set_title(f"drift vs {kind} frame (patch shifts)")
+        for i, ft in enumerate(flag):
+            ax.axvspan(ft - 0.4, ft + 0.4, color="red", alpha=0.12, lw=0,
+                       label="flagged frame" if i == 0 else None)
+        ax.set_title("drift vs the previous frame" if kind == "previous"
+                     else "drift vs the keyframe")
         ax.set_xlabel("frame t")
+        ax.set_ylim(bottom=0)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.legend(fontsize=7)
     axs[0].set_ylabel("px")
     fig.tight_layout()
