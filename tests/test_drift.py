@@ -186,13 +186,14 @@ def test_movie_drift_previous_and_keyframe():
 # ------------------------------------------------------------------------------- the report
 def _fake_run(tmp_path, images: dict[int, np.ndarray], keyframes: dict[int, int]):
     """A run folder with per-frame projections (Z=3 layers, C, Y, X) and frame entries."""
-    from tissuecarto.movie import MovieRun, _projection_files
+    from tissuecarto.io.runfolder import RunFolder
+    from tissuecarto.movie import MovieRun
 
     (tmp_path / "projections").mkdir()
     frames = []
     for t, img in images.items():
         stack = np.stack([np.full_like(img, np.nan), img, np.full_like(img, np.nan)])
-        tifffile.imwrite(_projection_files(tmp_path, t)["projection"],
+        tifffile.imwrite(RunFolder(tmp_path).projection_paths(t)["projection"],
                          stack.astype(np.float32), imagej=True, metadata={"axes": "ZCYX"})
         frames.append({"t": t, "keyframe": keyframes[t], "regime": "shrinkwrap",
                        "fidelity": {}, "flipped_uv": 0, "timings": {}})

@@ -358,10 +358,10 @@ def _surface_layer(cfg) -> int | None:
 def _read_frame_projection(out: Path, t: int) -> np.ndarray:
     """Frame ``t``'s projection (Z=layers, C, Y, X) float32 from the run folder.
 
-    The one place the report reads projections (to become ``RunFolder.read_projection``)."""
-    from .movie import _projection_files, _read_projection_stack
+    The one place the report's drift reads projections."""
+    from .io.runfolder import RunFolder
 
-    return _read_projection_stack(_projection_files(out, t)["projection"])
+    return RunFolder(out).read_projection(t)
 
 
 def frame_drift(out, frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
@@ -398,6 +398,7 @@ def frame_drift(out, frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
     import warnings
 
     from .drift import movie_drift
+    from .io.runfolder import RunFolderError
 
     out = Path(out)
     times = [int(f["t"]) for f in frames]
@@ -418,7 +419,7 @@ def frame_drift(out, frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
             grid = first[times[0]].shape[-1]
         opts = dict(default_drift_options(grid) if times else {}, **(options or {}))
         res = movie_drift(times, keys, image, **opts)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, RunFolderError) as exc:
         warnings.warn(f"report: drift not measured ({exc})", DriftWarning, stacklevel=2)
         for f in frames:
             f["drift"] = {"error": str(exc)}
