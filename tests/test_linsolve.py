@@ -1,4 +1,4 @@
-"""solve_spd: block-Jacobi preconditioned CG with an LU fallback."""
+"""linsolve: the direct factorization and the two conjugate-gradient solves with their fallback."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
 from tissuecarto.geometry import cotangent_laplacian
-from tissuecarto.linsolve import solve_spd
+from tissuecarto.linsolve import factorize_spd, solve_spd, solve_spd_columns
 from tissuecarto.synthetic import icosphere
 
 
@@ -46,3 +46,40 @@ def test_solve_spd_checks_the_block_size():
     a, b = _system(3)
     with pytest.raises(ValueError, match="multiple of block 4"):
         solve_spd(a, b, block=4)
+
+
+def test_factorize_spd_solves_many_right_hand_sides():
+    a, _ = _system(1, seed=2)
+    rng = np.random.default_rng(3)
+    b = rng.normal(size=(a.shape[0], 3))
+    solve = factorize_spd(a)
+    x = solve(b)
+    assert x.shape == b.shape
+    for k in range(3):
+        exact = spsolve(a.tocsc(), b[:, k])
+        assert np.abs(x[:, k] - exact).max() <= 1e-9 * np.abs(exact).max()
+    np.testing.assert_allclose(solve(b[:, 0]), x[:, 0], rtol=0, atol=1e-12 * np.abs(x).max())
+
+
+def test_solve_spd_columns_reaches_its_goal_from_a_start():
+    a, _ = _system(1, seed=4)
+    rng = np.random.default_rng(5)
+    exact = rng.normal(size=(a.shape[0], 3))
+    b = a @ exact
+    x0 = exact + 0.1 * rng.normal(size=exact.shape)
+    r0 = np.linalg.norm(b - a @ x0, axis=0)
+    x = solve_spd_columns(a, b, x0, rtol=1e-6, atol=0.0, maxiter=500)
+    r = np.linalg.norm(b - a @ x, axis=0)
+    assert np.all(r <= 1e-6 * r0) and np.all(r > 1e-10 * r0)  # iterated, not factorized
+    # one iteration cannot get there: the factorization answers, exact to rounding
+    y = solve_spd_columns(a, b, x0, rtol=1e-12, atol=0.0, maxiter=1)
+    assert np.abs(y - exact).max() <= 1e-9 * np.abs(exact).max()
+    # already converged at the start: the start is returned as it is
+    assert solve_spd_columns(a, b, exact, rtol=1e-3, atol=1e-4) is not None
+    np.testing.assert_array_equal(solve_spd_columns(a, b, exact, rtol=1e-3, atol=1e-4), exact)
+
+
+def test_solve_spd_columns_checks_shapes():
+    a, b = _system(1)
+    with pytest.raises(ValueError, match="do not match"):
+        solve_spd_columns(a, b, b)  # b must be (k, r)

@@ -185,6 +185,18 @@ def test_connected_components_and_adjacency():
     assert deg[:12].tolist() == [5] * 12  # icosahedron corners stay degree 5
 
 
+def test_vertex_adjacency_has_no_self_loops_from_degenerate_faces():
+    from tissuecarto.mesh import vertex_adjacency
+
+    faces = np.array([[0, 1, 2], [2, 1, 3], [3, 3, 1]])  # the last face is degenerate
+    a = vertex_adjacency(faces, 5)
+    assert a.shape == (5, 5) and a.has_sorted_indices
+    assert a.diagonal().tolist() == [0, 0, 0, 0, 0]
+    assert sorted(zip(*a.nonzero())) == [(0, 1), (0, 2), (1, 0), (1, 2), (1, 3), (2, 0), (2, 1),
+                                         (2, 3), (3, 1), (3, 2)]
+    assert set(a.data.tolist()) == {1.0}
+
+
 def test_submesh_and_remove_unreferenced():
     m = cylindrical_uv(icosphere(2))
     half = m.submesh(m.vertices[m.faces].mean(axis=1)[:, 2] > 0)

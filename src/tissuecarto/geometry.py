@@ -59,14 +59,28 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) unit vertex normals: area-weighted sum of adjacent face normals."""
+    """(n, 3) unit vertex normals: area-weighted sum of adjacent face normals.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int
+        Any subset of the faces is allowed: the normals are those of the sums over the faces
+        given (in their order), zero for vertices in none of them. The wrap updates the
+        normals near moved vertices this way, bitwise the same as the full computation.
+
+    Returns
+    -------
+    (n, 3) float64
+        Unit normals (zero where the summed normal vanishes).
+    """
     n = face_cross(vertices, faces)  # length = 2 * area, so the sum is area weighted
     nv = len(vertices)
     idx = np.asarray(faces, dtype=np.int64).T.ravel()  # corner 0 of every face, then 1, 2
     out = np.empty((nv, 3))
     for j in range(3):  # the same sums, in the same order, as np.add.at over the corners
         out[:, j] = np.bincount(idx, weights=np.tile(n[:, j], 3), minlength=nv)
-    ln = np.linalg.norm(out, axis=1, keepdims=True)
+    ln = np.sqrt(np.einsum("ij,ij->i", out, out))[:, None]
     return np.divide(out, ln, out=np.zeros_like(out), where=ln > 0)
 
 

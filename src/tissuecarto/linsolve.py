@@ -1,24 +1,62 @@
-"""Sparse symmetric positive definite solves for the per-vertex systems of the relaxation and
-pattern-alignment steps.
+"""Sparse symmetric positive definite (SPD) solves: the one module of the package that solves
+them.
 
-Those systems couple ``block`` unknowns per vertex (3 coordinates, or 2 tangential ones) through
-a mesh Laplacian, change at every outer iteration (the tangent planes move), and are solved
-from a good start (the previous iterate). A direct factorization costs ~0.3 s for a
-5000-vertex mesh each time; conjugate gradients preconditioned by the inverse of each vertex's
-diagonal block, started from the previous solution, needs a few tens of sparse products.
+- :func:`factorize_spd`: a direct factorization, computed once and applied to many right-hand
+  sides (the Laplace solves of the parametrizations, the implicit steps of the density flow,
+  the harmonic fill of UV repair), and the fallback of the iterative solves.
+- :func:`solve_spd`: one right-hand side, block-Jacobi preconditioned conjugate gradients
+  (scipy's) from a good start, to a tight residual (the per-vertex systems of relaxation and
+  pattern alignment, which couple ``block`` unknowns per vertex and change at every outer
+  iteration, so a factorization would be redone each time: ~0.3 s for 5000 vertices against a
+  few tens of sparse products).
+- :func:`solve_spd_columns`: several right-hand sides at once (the three coordinates of the
+  surface fit of the shrink-wrap), Jacobi preconditioned conjugate gradients on the correction
+  from the current iterate, to a loose per-column goal.
+
+The iterative solves fall back to :func:`factorize_spd` when they do not converge.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import LinearOperator, cg
 
-__all__ = ["solve_spd"]
+__all__ = ["factorize_spd", "solve_spd", "solve_spd_columns"]
 
 
-def _block_jacobi(a: sp.csr_matrix, block: int) -> LinearOperator:
+def factorize_spd(a: sp.spmatrix) -> Callable[[np.ndarray], np.ndarray]:
+    """Factorize a sparse symmetric positive (semi-)definite matrix once.
+
+    SuperLU in symmetric mode (diagonal pivots) with a minimum-degree ordering of
+    ``A^T + A``: about twice as fast as the default for mesh Laplacians.
+
+    Parameters
+    ----------
+    a : (k, k) sparse matrix
+
+    Returns
+    -------
+    solve : callable
+        ``solve(b)`` for (k,) or (k, r) right-hand sides, returning float64 of b's shape.
+
+    Raises
+    ------
+    RuntimeError
+        From SuperLU, when ``a`` is exactly singular.
+    """
+    from scipy.sparse.linalg import splu
+
+    lu = splu(sp.csc_matrix(a), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+              options={"SymmetricMode": True})
+    return lambda b: lu.solve(np.asarray(b, dtype=np.float64))
+
+
+def _block_jacobi(a: sp.csr_matrix, block: int):
     """Preconditioner: the inverses of the (block x block) diagonal blocks of ``a``."""
+    from scipy.sparse.linalg import LinearOperator
+
     n = a.shape[0] // block
     base = block * np.arange(n)
     d = np.empty((n, block, block))
@@ -37,10 +75,10 @@ def _block_jacobi(a: sp.csr_matrix, block: int) -> LinearOperator:
 
 def solve_spd(a: sp.spmatrix, b: np.ndarray, x0: np.ndarray | None = None, block: int = 1,
               rtol: float = 1e-8, maxiter: int = 2000) -> np.ndarray:
-    """Solve ``a x = b`` for a sparse symmetric positive definite ``a``.
+    """Solve ``a x = b`` for a sparse symmetric positive definite ``a``, one right-hand side.
 
-    Block-Jacobi preconditioned conjugate gradients from ``x0``; falls back to a sparse LU
-    factorization when CG does not reach ``rtol`` within ``maxiter`` iterations.
+    Block-Jacobi preconditioned conjugate gradients from ``x0``; falls back to
+    :func:`factorize_spd` when CG does not reach ``rtol`` within ``maxiter`` iterations.
 
     Parameters
     ----------
@@ -60,6 +98,8 @@ def solve_spd(a: sp.spmatrix, b: np.ndarray, x0: np.ndarray | None = None, block
     -------
     (k,) float64
     """
+    from scipy.sparse.linalg import cg
+
     a = sp.csr_matrix(a)
     b = np.asarray(b, dtype=np.float64).ravel()
     if a.shape[0] % block:
@@ -70,6 +110,70 @@ def solve_spd(a: sp.spmatrix, b: np.ndarray, x0: np.ndarray | None = None, block
                  rtol=rtol, atol=0.0, maxiter=maxiter, M=_block_jacobi(a, block))
     if info == 0 and np.all(np.isfinite(x)):
         return x
-    from .parametrize import _spd_solver  # an ill-conditioned system: factorize
+    return factorize_spd(a)(b)  # an ill-conditioned system: factorize
 
-    return _spd_solver(a)(b)
+
+def _pcg_columns(a: sp.csr_matrix, rhs: np.ndarray, x: np.ndarray, rtol: float, atol: float,
+                 maxiter: int) -> np.ndarray | None:
+    """Jacobi-preconditioned CG on every column at once from ``x``; None if not converged."""
+    r = rhs - a @ x
+    r0 = np.linalg.norm(r, axis=0)
+    goal = np.maximum(rtol * r0, atol * np.sqrt(len(x)))
+    if np.all(r0 <= goal):
+        return x
+    minv = (1.0 / a.diagonal())[:, None]
+    z = minv * r
+    p = z.copy()
+    rz = np.einsum("ij,ij->j", r, z)
+    d = np.zeros_like(x)
+    tmp = np.empty_like(x)  # in-place updates: the same arithmetic without temporaries
+    for _ in range(int(maxiter)):
+        ap = a @ p
+        alpha = rz / np.maximum(np.einsum("ij,ij->j", p, ap), 1e-300)
+        d += np.multiply(alpha, p, out=tmp)
+        r -= np.multiply(alpha, ap, out=tmp)
+        if np.all(np.linalg.norm(r, axis=0) <= goal):
+            return x + d
+        np.multiply(minv, r, out=z)
+        rz_new = np.einsum("ij,ij->j", r, z)
+        p *= rz_new / np.maximum(rz, 1e-300)
+        p += z
+        rz = rz_new
+    return None
+
+
+def solve_spd_columns(a: sp.spmatrix, b: np.ndarray, x0: np.ndarray, *, rtol: float = 1e-3,
+                      atol: float = 1e-4, maxiter: int = 80) -> np.ndarray:
+    """Solve ``a X = B`` for a sparse SPD ``a`` and several right-hand sides, from ``x0``.
+
+    Jacobi (diagonal) preconditioned conjugate gradients on all columns together, on the
+    correction ``X - x0``; falls back to :func:`factorize_spd` when a column has not converged
+    after ``maxiter`` iterations.
+
+    Parameters
+    ----------
+    a : (k, k) sparse matrix
+        Symmetric positive definite.
+    b : (k, r) float64
+    x0 : (k, r) float64
+        Start (the current iterate).
+    rtol : float
+        A column has converged when its residual is below ``rtol`` times its residual at
+        ``x0`` ...
+    atol : float
+        ... or below ``atol * sqrt(k)`` (an RMS residual per row in the unit of ``b``: µm when
+        the rows of ``a`` are normalized to a unit data weight).
+    maxiter : int
+
+    Returns
+    -------
+    (k, r) float64
+    """
+    a = sp.csr_matrix(a)
+    b = np.asarray(b, dtype=np.float64)
+    x0 = np.asarray(x0, dtype=np.float64)
+    if b.ndim != 2 or x0.shape != b.shape or a.shape != (len(b), len(b)):
+        raise ValueError(f"solve_spd_columns: a {a.shape}, b {b.shape} and x0 {x0.shape} do not "
+                         f"match (a (k, k), b and x0 (k, r))")
+    x = _pcg_columns(a, b, x0, rtol, atol, maxiter)
+    return factorize_spd(a)(b) if x is None else x

@@ -260,11 +260,9 @@ class Mesh:
         return labels
 
     def adjacency(self) -> sp.csr_matrix:
-        """(n, n) symmetric vertex adjacency matrix with ones on edges."""
-        e = self.edges
-        n = self.n_vertices
-        a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-        return (a + a.T).tocsr()
+        """(n, n) symmetric vertex adjacency matrix with ones on edges (see
+        :func:`vertex_adjacency`)."""
+        return vertex_adjacency(self.faces, self.n_vertices)
 
     def remove_unreferenced(self) -> Mesh:
         """Drop vertices (and UV vertices) that no face references."""
@@ -383,6 +381,31 @@ def unique_edges(faces: np.ndarray) -> np.ndarray:
     """(e, 2) unique undirected edges, each row sorted."""
     he = np.sort(directed_edges(faces), axis=1)
     return np.unique(he, axis=0)
+
+
+def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+    """(n, n) symmetric 0/1 vertex adjacency of the edges of ``faces``, empty diagonal.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+    n_vertices : int
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        Canonical CSR (sorted indices, no duplicates), ones where two distinct vertices share
+        an edge; a degenerate face's repeated corner adds no self-loop.
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    n = int(n_vertices)
+    i = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    j = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    keep = i != j
+    a = sp.coo_matrix((np.ones(int(keep.sum())), (i[keep], j[keep])), shape=(n, n)).tocsr()
+    a = a + a.T
+    a.data[:] = 1.0
+    return a
 
 
 def _edge_keys(e: np.ndarray, n: int) -> np.ndarray:

@@ -174,7 +174,7 @@ def equalize_area(source: Mesh, target: Mesh, positions: np.ndarray, steps: int 
     import scipy.sparse as sp
 
     from .geometry import cotangent_laplacian, mass_matrix
-    from .parametrize import _spd_solver
+    from .linsolve import factorize_spd
 
     y, g = target.vertices, target.faces
     loc = locator or SurfaceLocator(y, g)
@@ -197,8 +197,8 @@ def equalize_area(source: Mesh, target: Mesh, positions: np.ndarray, steps: int 
     dep = np.zeros(len(y))
     for k in range(3):
         np.add.at(dep, g[face, k], ms * bary[:, k])
-    rho = _spd_solver(sp.diags(mass) - (4 * h * h) * lap)(dep)  # de-noise the deposit
-    advance = _spd_solver(sp.diags(mass) - dt * lap)
+    rho = factorize_spd(sp.diags(mass) - (4 * h * h) * lap)(dep)  # de-noise the deposit
+    advance = factorize_spd(sp.diags(mass) - dt * lap)
     for _ in range(int(steps)):
         rho = advance(mass * rho)
         gv = avg @ (grad @ rho).reshape(3, m).T  # (p, 3) vertex gradients

@@ -27,10 +27,10 @@ from dataclasses import dataclass, field
 import igl
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import dijkstra
 
 from .geometry import cotangent_laplacian, face_areas, signed_areas_2d, uniform_laplacian
+from .linsolve import factorize_spd
 from .mesh import Mesh
 
 __all__ = [
@@ -274,15 +274,6 @@ def _laplacian(vertices: np.ndarray, faces: np.ndarray, weights: str) -> sp.csr_
     return (a - sp.diags(np.asarray(a.sum(axis=1)).ravel())).tocsr()
 
 
-def _spd_solver(a: sp.spmatrix):
-    """Factorize a sparse symmetric positive (semi-)definite matrix once; returns ``solve(b)``
-    for (k,) or (k, r) right-hand sides. SuperLU in symmetric mode with a minimum-degree
-    ordering of A^T + A: about twice as fast as the default for mesh Laplacians."""
-    lu = spla.splu(sp.csc_matrix(a), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                   options={"SymmetricMode": True})
-    return lambda b: lu.solve(np.asarray(b, dtype=np.float64))
-
-
 def _dirichlet(lap: sp.csr_matrix, fixed: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Solve ``lap x = 0`` on the free vertices with ``x[fixed] = values``; (n, k) result."""
     n = lap.shape[0]
@@ -295,7 +286,7 @@ def _dirichlet(lap: sp.csr_matrix, fixed: np.ndarray, values: np.ndarray) -> np.
     if len(free):
         a = lap[free][:, free].tocsc()
         rhs = -(lap[free][:, fixed] @ values)
-        x[free] = _spd_solver(-a)(-rhs)
+        x[free] = factorize_spd(-a)(-rhs)
     return x
 
 
@@ -518,7 +509,7 @@ def map_to_annulus(mesh: Mesh, boundaries: tuple | None = None) -> AnnulusMap:
     nc = len(vc)
     keep = np.arange(1, nc)
     vv = np.zeros(nc)
-    vv[keep] = _spd_solver(k[keep][:, keep])(rhs[keep])
+    vv[keep] = factorize_spd(k[keep][:, keep])(rhs[keep])
     # period: jump of v between copies of the same original vertex (along the cut)
     order = np.argsort(idx, kind="stable")
     first = np.zeros(n, np.int64)
@@ -604,7 +595,7 @@ def _pole_map(lap: sp.csr_matrix, v: np.ndarray, f: np.ndarray, pf: int) -> np.n
     pin = int(np.argmax(np.linalg.norm(v - v[f[pf]].mean(axis=0), axis=1)))
     keep = np.flatnonzero(np.arange(n) != pin)
     z = np.zeros((n, 2))
-    z[keep] = _spd_solver(-lap[keep][:, keep])(-rhs[keep])
+    z[keep] = factorize_spd(-lap[keep][:, keep])(-rhs[keep])
     z -= z[pin]
     z /= max(np.median(np.linalg.norm(z, axis=1)), 1e-300)
     p = stereographic_to_sphere(z)

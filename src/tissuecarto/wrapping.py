@@ -33,7 +33,8 @@ import warnings
 import numpy as np
 import scipy.sparse as sp
 
-from .geometry import SurfaceLocator, face_cross
+from .geometry import SurfaceLocator, face_cross, vertex_normals
+from .linsolve import solve_spd_columns
 from .mesh import Mesh
 from .smoothing import umbrella_operator
 
@@ -65,46 +66,20 @@ def _touching(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return mask[faces[:, 0]] | mask[faces[:, 1]] | mask[faces[:, 2]]
 
 
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) area-weighted unit vertex normals (bincount instead of ``np.add.at``)."""
-    return _vertex_normals_of(vertices, faces, len(vertices))
-
-
 def _update_vertex_normals(normals: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
                            moved: np.ndarray) -> np.ndarray:
-    """:func:`_vertex_normals` after the vertices ``moved`` (bool (n,)) changed: only the
-    normals of the vertices of faces touching them are recomputed, from all their faces in the
-    same order as the full computation (so the values are bitwise the same)."""
+    """:func:`~tissuecarto.geometry.vertex_normals` after the vertices ``moved`` (bool (n,))
+    changed: only the normals of the vertices of faces touching them are recomputed, from all
+    their faces in the same order as the full computation (so the values are bitwise the
+    same)."""
     hit = _touching(moved, faces)
     ring = np.zeros(len(vertices), dtype=bool)
     ring[faces[hit].ravel()] = True  # vertices whose normal changed
     sub = faces[_touching(ring, faces)]  # every face of those vertices, in the original order
-    fresh = _vertex_normals_of(vertices, sub, len(vertices))
+    fresh = vertex_normals(vertices, sub)
     out = normals.copy()
     out[ring] = fresh[ring]
     return out
-
-
-def _vertex_normals_of(vertices: np.ndarray, faces: np.ndarray, n: int) -> np.ndarray:
-    fn = face_cross(vertices, faces)
-    idx = faces.T.ravel()
-    out = np.empty((n, 3))
-    for k in range(3):
-        out[:, k] = np.bincount(idx, weights=np.tile(fn[:, k], 3), minlength=n)
-    ln = np.sqrt(np.einsum("ij,ij->i", out, out))[:, None]
-    return np.divide(out, ln, out=np.zeros_like(out), where=ln > 0)
-
-
-def _adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
-    """(n, n) symmetric 0/1 vertex adjacency (edges of ``faces``), empty diagonal."""
-    f = np.asarray(faces, dtype=np.int64)
-    i = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
-    j = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
-    keep = i != j
-    a = sp.coo_matrix((np.ones(int(keep.sum())), (i[keep], j[keep])), shape=(n, n)).tocsr()
-    a = a + a.T
-    a.data[:] = 1.0
-    return a
 
 
 def _umbrella_rows(adjacency: sp.csr_matrix, rows: np.ndarray) -> sp.csr_matrix:
@@ -136,26 +111,6 @@ def _check_target(source: Mesh, target: Mesh) -> None:
         raise ValueError(f"target mesh {target.name!r} has NaN or infinite vertices")
 
 
-def _spd_solve(a: sp.spmatrix, rhs: np.ndarray) -> np.ndarray:
-    """Solve ``a x = rhs`` for a sparse symmetric positive definite ``a`` (n, n), rhs (n, k).
-
-    Uses libigl's sparse Cholesky (Eigen, one factorization for all right-hand sides).
-    """
-    import igl
-
-    a = sp.csc_matrix(a)
-    n, k = rhs.shape
-    x = np.asarray(igl.min_quad_with_fixed(
-        a, np.ascontiguousarray(-rhs), np.zeros(0, np.int64), np.zeros((0, k)),
-        sp.csc_matrix((0, n)), np.zeros((0, k)), True))
-    if x.shape == (n, k) and np.all(np.isfinite(x)):
-        return x
-    import scipy.sparse.linalg as sla  # pragma: no cover - Cholesky failed, fall back to LU
-
-    lu = sla.splu(a, permc_spec="MMD_AT_PLUS_A")
-    return lu.solve(rhs)
-
-
 def _active_system(act: np.ndarray, n: int, w_all: np.ndarray, c_all: np.ndarray, w: float,
                    cov_diag: np.ndarray | None, cov_rhs: np.ndarray | None, lam: float,
                    k: sp.csr_matrix, x: np.ndarray, y: np.ndarray):
@@ -181,41 +136,6 @@ def _active_system(act: np.ndarray, n: int, w_all: np.ndarray, c_all: np.ndarray
     xf[act] = 0.0  # only the fixed neighbours couple
     rhs = rhs - lk @ xf
     return (sp.diags(d0) + lk[:, act]).tocsr(), rhs
-
-
-def _pcg_correction(a: sp.csr_matrix, rhs: np.ndarray, x: np.ndarray, rtol: float = 1e-3,
-                    atol: float = 1e-4, maxiter: int = 80) -> np.ndarray | None:
-    """Solve ``a y = rhs`` (SPD, (n, n); rhs (n, k)) starting from ``x``, by block Jacobi-
-    preconditioned conjugate gradients on the correction ``y - x``. Returns None when it does
-    not converge (the caller falls back to a direct solve).
-
-    Convergence: every column's residual below ``rtol`` times its initial residual or ``atol``
-    (µm-scaled, since the rows of ``a`` are normalized to a unit data weight).
-    """
-    r = rhs - a @ x
-    r0 = np.linalg.norm(r, axis=0)
-    goal = np.maximum(rtol * r0, atol * np.sqrt(len(x)))
-    if np.all(r0 <= goal):
-        return x
-    minv = (1.0 / a.diagonal())[:, None]
-    z = minv * r
-    p = z.copy()
-    rz = np.einsum("ij,ij->j", r, z)
-    d = np.zeros_like(x)
-    tmp = np.empty_like(x)  # in-place updates: the same arithmetic without temporaries
-    for _ in range(int(maxiter)):
-        ap = a @ p
-        alpha = rz / np.maximum(np.einsum("ij,ij->j", p, ap), 1e-300)
-        d += np.multiply(alpha, p, out=tmp)
-        r -= np.multiply(alpha, ap, out=tmp)
-        if np.all(np.linalg.norm(r, axis=0) <= goal):
-            return x + d
-        np.multiply(minv, r, out=z)
-        rz_new = np.einsum("ij,ij->j", r, z)
-        p *= rz_new / np.maximum(rz, 1e-300)
-        p += z
-        rz = rz_new
-    return None
 
 
 def flipped_faces(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None
@@ -330,7 +250,7 @@ def smooth_on_surface(mesh: Mesh, target: Mesh, iterations: int = 10, step: floa
             move[f.astype(np.int64)] = False
     idx = np.flatnonzero(move)
     if weights == "uniform":
-        adj = _adjacency(mesh.faces, n) if adjacency is None else adjacency
+        adj = mesh.adjacency() if adjacency is None else adjacency
         u = _umbrella_rows(adj, idx)
     else:
         u = umbrella_operator(mesh.vertices, mesh.faces, weights)[idx]
@@ -446,7 +366,7 @@ def untangle(mesh: Mesh, target: Mesh, locator: SurfaceLocator | None = None, ri
     flipped = np.asarray(flipped, dtype=np.int64)
     if len(flipped) == 0:
         return mesh, 0
-    adj = _adjacency(mesh.faces, mesh.n_vertices) if adjacency is None else adjacency
+    adj = mesh.adjacency() if adjacency is None else adjacency
     out = mesh
     for r in range(int(max_rounds)):
         bad = np.zeros(mesh.n_vertices, dtype=bool)
@@ -514,7 +434,7 @@ def cover(mesh: Mesh, target: Mesh, threshold: float = 0.5, radius: float | None
         dist = np.zeros(len(tv))
         face = np.zeros(len(tv), dtype=np.int64)
         bary = np.zeros((len(tv), 3))
-        vn = _vertex_normals(out.vertices, out.faces)
+        vn = vertex_normals(out.vertices, out.faces)
         side = np.empty((out.n_faces, 3))  # one coordinate at a time: cheaper gathers
         for k in range(3):
             xk = out.vertices[:, k]
@@ -674,7 +594,7 @@ def _local_delaunay(mesh: Mesh, faces_idx: np.ndarray, rings: int = 3) -> Mesh:
     faces_idx = np.asarray(faces_idx, dtype=np.int64)
     if len(faces_idx) == 0:
         return mesh
-    adj = _adjacency(mesh.faces, mesh.n_vertices)
+    adj = mesh.adjacency()
     region = _dilate_vertices(_mask(mesh.faces[faces_idx].ravel(), mesh.n_vertices), adj, rings)
     sub = np.flatnonzero(region[mesh.faces].all(axis=1))
     patch = mesh.replace(faces=mesh.faces[sub],
@@ -789,7 +709,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         raise ValueError("stiffness and coverage must be non-negative")
     if coverage_mode not in ("vertex", "surface"):
         raise ValueError(f"coverage_mode must be 'vertex' or 'surface', got {coverage_mode!r}")
-    adj = _adjacency(faces, n) if adjacency is None else adjacency
+    adj = source.adjacency() if adjacency is None else adjacency
     deg = np.diff(adj.indptr).astype(np.float64)
     k = (sp.diags(deg) - adj).tocsr()  # membrane (graph) Laplacian
     tv = target.vertices
@@ -817,7 +737,7 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
         d_fwd, fface, c = loc.closest(x[queried])
         wf = np.ones(len(queried))
         if min_cos > -1.0 or (coverage > 0 and coverage_mode == "vertex"):
-            vn_x = _vertex_normals(x, faces) if vn_x is None or len(moved) > n // 4 else \
+            vn_x = vertex_normals(x, faces) if vn_x is None or len(moved) > n // 4 else \
                 _update_vertex_normals(vn_x, x, faces, _mask(moved, n))
             if it == 0 and _scratch is not None:
                 _scratch["source_normals"] = vn_x
@@ -924,9 +844,9 @@ def fit_surface(source: Mesh, target: Mesh, *, iterations: int = 6,
                 a_aa = a_act[:, act]
             else:
                 a_aa, rhs_a = a_mat, rhs
-        y = _pcg_correction(a_aa, rhs_a, x[act])
+        y = solve_spd_columns(a_aa, rhs_a, x[act], rtol=1e-3, atol=1e-4, maxiter=80)
         x = x.copy()
-        x[act] = _spd_solve(a_aa, rhs_a) if y is None else y
+        x[act] = y
         fresh[act] = False
         moved = act
         info["rounds"].append(rnd)
@@ -1041,7 +961,7 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         opts.setdefault("stiffness", 0.5)
         new = np.zeros(refined.n_vertices, dtype=bool)
         new[fit.n_vertices:] = True
-        adj = _adjacency(refined.faces, refined.n_vertices)
+        adj = refined.adjacency()
         near = _dilate_vertices(new, adj, 3)
         fit, more = fit_surface(refined, target, locator=loc, return_info=True, project=False,
                                 active=near, adjacency=adj, **opts)
@@ -1063,7 +983,7 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
     fit = fit.with_vertices(c)
     # exact flip tests only where a face turned away from the source's normals or is new
     if ref_normals is None:
-        ref_normals = _vertex_normals(source.vertices, source.faces)
+        ref_normals = vertex_normals(source.vertices, source.faces)
     flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
     fit, _ = untangle(fit, target, loc, flipped=flips, adjacency=adj)
     info["inserted_vertices"] = 0
@@ -1073,7 +993,7 @@ def shrinkwrap_step(source: Mesh, target: Mesh, keyframe: Mesh | None = None, *,
         fit, inserted = cover(fit, target, threshold=cover_threshold, max_rounds=cover_rounds,
                               locator=loc, reject_flipped=False)
         flips = _flipped_subset(fit, target, loc, _flip_candidates(fit, ref_normals))
-        adj = _adjacency(fit.faces, fit.n_vertices) if len(flips) else None
+        adj = fit.adjacency() if len(flips) else None
         fit, left = untangle(fit, target, loc, fixed=inserted, flipped=flips, max_rounds=3,
                              adjacency=adj)
         info["cover_fallback"] = bool(left)
