@@ -262,6 +262,52 @@ def test_flips_are_judged_per_island():
     assert flipped_triangles(two, per_island=False).sum() == disk.n_faces
 
 
+def test_one_flipped_definition_per_island_and_whole_map_views_agree(tmp_path, capsys):
+    """A map of three islands (a cylindrical map with its seam, a mirrored disk, a disk with
+    two folded triangles): ``tissuecarto info`` (uv.flipped_triangles) and the movie's reports
+    (metrics.flipped_uv_triangles) count the same triangles, and the per-island view is the
+    whole-map definition applied to each island alone."""
+    import json
+
+    from tissuecarto.cli import main
+    from tissuecarto.io import write_mesh
+    from tissuecarto.metrics import flipped_uv_triangles
+
+    cyl = cylindrical_uv(uv_sphere(12, 24), axis="z")
+    assert len(cyl.seam_edges()) > 0
+    disk = planar_uv(grid_disk(6), axis="z")
+    folded = disk.uv.copy()
+    inner = np.flatnonzero(~uv_boundary_vertices(disk))
+    folded[inner[:2]] += [0.6, 0.0]  # drags two interior vertices over their neighbours
+    parts = [(cyl.vertices, cyl.faces, cyl.uv, cyl.uv_faces),
+             (disk.vertices + [5, 0, 0], disk.faces, disk.uv * [-1, 1] + [3, 0], disk.uv_faces),
+             (disk.vertices + [10, 0, 0], disk.faces, folded + [6, 0], disk.uv_faces)]
+    v, f, uv, uvf, nv, nuv = [], [], [], [], 0, 0
+    for pv, pf, puv, puvf in parts:
+        v.append(pv), f.append(pf + nv), uv.append(puv), uvf.append(puvf + nuv)
+        nv, nuv = nv + len(pv), nuv + len(puv)
+    m = Mesh(np.vstack(v), np.vstack(f), np.vstack(uv), np.vstack(uvf))
+    lab = uv_islands(m)
+    assert lab.max() == 2
+    per_island = flipped_triangles(m)
+    assert 0 < per_island.sum() < 20  # the folds only; the mirrored island is not flipped
+    assert not per_island[lab == 1].any() and per_island[lab == 2].any()
+    for i in range(3):  # the per-island view is the whole-map definition on each island
+        alone = m.submesh(lab == i)
+        np.testing.assert_array_equal(per_island[lab == i],
+                                      flipped_triangles(alone, per_island=False))
+    # the movie's reports and tissuecarto info say the same
+    np.testing.assert_array_equal(flipped_uv_triangles(m), per_island)
+    whole = flipped_uv_triangles(m, per_island=False)
+    np.testing.assert_array_equal(whole, flipped_triangles(m, per_island=False))
+    assert whole[lab == 1].all()  # the whole-map view counts the mirrored chart as flipped
+    path = write_mesh(m, tmp_path / "islands.obj")
+    assert main(["info", str(path), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["uv_islands"] == 3
+    assert info["flipped_uv_triangles"] == int(per_island.sum())
+
+
 def test_missing_uv_raises():
     with pytest.raises(ValueError, match="no UV"):
         flipped_triangles(icosphere(1))

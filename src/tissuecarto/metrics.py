@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .geometry import SurfaceLocator, face_areas, signed_areas_2d
+from .geometry import SurfaceLocator, face_areas
 from .mesh import Mesh
 
 __all__ = [
@@ -101,16 +101,14 @@ def area_distortion(mesh: Mesh, reference: Mesh) -> np.ndarray:
         return np.log2(np.maximum(a, 1e-300) / np.maximum(b, 1e-300))
 
 
-def flipped_uv_triangles(mesh: Mesh) -> np.ndarray:
-    """(m,) bool: UV triangles whose orientation is opposite to the majority of the map.
-
-    Degenerate (zero-area) UV triangles count as flipped too, since they break lookup.
+def flipped_uv_triangles(mesh: Mesh, *, per_island: bool = True) -> np.ndarray:
+    """(m,) bool: flipped UV triangles, by the package's one definition
+    (:func:`tissuecarto.uv.flipped_triangles`): against the majority orientation of their UV
+    island (``per_island=False``: of the whole map); degenerate ones count as flipped.
     """
-    if mesh.uv is None:
-        raise ValueError("mesh has no UV map")
-    s = signed_areas_2d(mesh.uv, mesh.uv_faces)
-    sign = 1.0 if np.sum(s) >= 0 else -1.0
-    return s * sign <= 0
+    from .uv import flipped_triangles
+
+    return flipped_triangles(mesh, per_island=per_island)
 
 
 def count_flipped_normals(before: Mesh, after: Mesh) -> int:

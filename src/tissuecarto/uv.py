@@ -30,7 +30,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from .geometry import cotangent_laplacian, signed_areas_2d
+from .geometry import cotangent_laplacian, signed_areas_2d, uniform_laplacian
+from .linsolve import factorize_spd
 from .mesh import Mesh, boundary_edges, unique_edges
 
 __all__ = [
@@ -337,30 +338,29 @@ def uv_boundary_vertices(mesh: Mesh) -> np.ndarray:
 def flipped_triangles(mesh: Mesh, per_island: bool = True) -> np.ndarray:
     """(m,) bool: UV triangles oriented against the majority of their island (or map).
 
+    The one definition of a flipped UV triangle in the package (``tissuecarto info``,
+    :func:`tissuecarto.metrics.flipped_uv_triangles` in the movie's reports, :func:`repair_uv`
+    and the UV layout plot all use it): a triangle is flipped when its signed UV area does not
+    have the sign of the total signed area of its group of faces. Degenerate (zero-area) UV
+    triangles count as flipped, since they break lookup.
+
     Parameters
     ----------
     mesh : Mesh
         With a UV map.
     per_island : bool
-        Decide the majority orientation per UV island (by total signed area), so that a
-        mirrored island is not counted as flipped as a whole. ``False`` uses the whole map,
-        like :func:`tissuecarto.metrics.flipped_uv_triangles`.
-
-    Degenerate (zero-area) UV triangles count as flipped.
+        Groups are the UV islands (:func:`uv_islands`), so that a mirrored island, a valid
+        chart, is not counted as flipped as a whole: the flips of each island are those of
+        the island alone with ``per_island=False``. ``False``: one group, the whole map.
     """
     _require_uv(mesh)
-    if not per_island:
-        from .metrics import flipped_uv_triangles
-
-        return flipped_uv_triangles(mesh)
-    s = signed_areas_2d(mesh.uv, mesh.uv_faces)
-    lab = uv_islands(mesh)
-    total = np.bincount(lab, weights=s)
-    sign = np.where(total >= 0, 1.0, -1.0)[lab]
-    return s * sign <= 0
+    groups = uv_islands(mesh) if per_island else np.zeros(mesh.n_faces, dtype=np.int64)
+    return _flips_with_labels(mesh.uv, mesh.uv_faces, groups)
 
 
 def _flips_with_labels(uv: np.ndarray, uv_faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(m,) bool: signed area of each UV triangle against the sign of its group's total
+    (``labels`` (m,) int, groups 0..k-1); zero counts as flipped."""
     s = signed_areas_2d(uv, uv_faces)
     total = np.bincount(labels, weights=s)
     return s * np.where(total >= 0, 1.0, -1.0)[labels] <= 0
@@ -409,7 +409,7 @@ def repair_uv(mesh: Mesh, rings: int = 2, weights: str = "uniform", max_rounds: 
     if not flipped.any():
         return mesh.replace(uv=mesh.uv.copy())
     if weights == "uniform":
-        lap = -_uniform_laplacian(uvf, n_uv)
+        lap = -uniform_laplacian(uvf, n_uv)
     else:
         cut = mesh.cut_along_seams()
         lap = -sp.csr_matrix(cotangent_laplacian(cut.vertices, cut.faces))
@@ -445,24 +445,15 @@ def repair_uv(mesh: Mesh, rings: int = 2, weights: str = "uniform", max_rounds: 
     return mesh.replace(uv=uv)
 
 
-def _uniform_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
-    e = unique_edges(faces)
-    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-    a = a + a.T
-    return (a - sp.diags(np.asarray(a.sum(axis=1)).ravel())).tocsr()
-
-
 def _harmonic_fill(lap: sp.csr_matrix, uv: np.ndarray, free: np.ndarray) -> np.ndarray:
     """Solve ``L_ff x_f = -L_fb x_b`` (L positive semi-definite) for the free vertices."""
-    from scipy.sparse.linalg import splu
-
     fi = np.flatnonzero(free)
     bi = np.flatnonzero(~free)
     lff = lap[fi][:, fi].tocsc()
     rhs = -(lap[fi][:, bi] @ uv[bi])
     out = uv.copy()
     try:
-        out[fi] = splu(lff).solve(rhs)
+        out[fi] = factorize_spd(lff)(rhs)
     except RuntimeError:  # a free component touching no fixed vertex: singular
         from scipy.sparse.linalg import lsqr
 
