@@ -74,3 +74,27 @@ def test_bad_mesh_is_one_line_and_exit_code_2(tmp_path, capsys, content):
         assert err.count("\n") == 1 and "bad.obj" in err and "Traceback" not in err
     code, _, err = run(["info", tmp_path / "missing.obj"], capsys)
     assert code == 2 and "missing.obj" in err
+
+
+def test_a_closed_stdout_ends_quietly(tmp_path):
+    """``tissuecarto info MESH | head -1``: the reader is gone before the table is written;
+    the command ends with 141 (SIGPIPE's shell code) and no traceback."""
+    import os
+    import subprocess
+    import sys
+
+    p = write_mesh(torus(), tmp_path / "torus.obj")
+    for argv, code in ((["info", str(p)], 141), (["--help"], 0)):
+        r, w = os.pipe()
+        os.close(r)  # the reader has closed the pipe before the first line
+        try:
+            done = subprocess.run([sys.executable, "-m", "tissuecarto", *argv], stdout=w,
+                                  stderr=subprocess.PIPE, text=True, timeout=120, check=False)
+        finally:
+            os.close(w)
+        assert done.returncode == code, done.stderr
+        assert done.stderr == ""
+    # with a reader, the same command still prints its table and ends with 0
+    done = subprocess.run([sys.executable, "-m", "tissuecarto", "info", str(p)],
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0 and "vertices        288" in done.stdout

@@ -5,12 +5,17 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..cli import LazyChoices
 from ..errors import TissuecartoError
 
 
-def register(subparsers) -> None:
+def _fields() -> tuple[str, ...]:
     from ..napari._layers import FIELDS
 
+    return FIELDS
+
+
+def register(subparsers) -> None:
     p = subparsers.add_parser(
         "view",
         help="open a movie run (or meshes, projection TIFFs) in napari",
@@ -21,8 +26,9 @@ def register(subparsers) -> None:
                     "napari extra: pip install 'tissuecarto[napari]'.",
     )
     p.add_argument("paths", nargs="*", type=Path, help="run folders, meshes, projection TIFFs")
-    p.add_argument("--field", choices=list(FIELDS), default=FIELDS[0],
-                   help="colour of the wrapped surface of a run (default: %(default)s)")
+    p.add_argument("--field", choices=LazyChoices(_fields), default=None, metavar="FIELD",
+                   help="colour of the wrapped surface of a run: %(choices)s (default: the "
+                        "first)")
     p.add_argument("--no-volumes", action="store_true",
                    help="do not load the volumes of a run")
     p.set_defaults(func=run)
@@ -46,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     opener._volumes.value = not args.no_volumes
     for p in args.paths:
         if p.is_dir() and (p / "run.json").exists():
-            opener.open_run(p, field=args.field)
+            opener.open_run(p, field=args.field or _fields()[0])
         else:
             viewer.open(str(p), plugin="tissuecarto")
     napari.run()

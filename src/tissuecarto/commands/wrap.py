@@ -4,10 +4,16 @@ from __future__ import annotations
 
 import argparse
 
+from ..cli import LazyChoices
 
-def register(subparsers) -> None:
+
+def _methods() -> list[str]:
     from ..propagation import METHODS
 
+    return sorted(METHODS)
+
+
+def register(subparsers) -> None:
     p = subparsers.add_parser(
         "wrap",
         help="wrap a keyframe mesh (with its UV map) onto every frame's mesh",
@@ -21,8 +27,9 @@ def register(subparsers) -> None:
     p.add_argument("keyframe", metavar="KEYFRAME",
                    help="mesh carrying the UV map (OBJ with vt), lying on one frame's surface")
     p.add_argument("meshes", metavar="MESHES", nargs="+", help="one mesh per frame, in order")
-    p.add_argument("--method", choices=sorted(METHODS), default="shrinkwrap",
-                   help="propagation method (default shrinkwrap)")
+    p.add_argument("--method", choices=LazyChoices(_methods), default="shrinkwrap",
+                   metavar="METHOD", help="propagation method: %(choices)s (default "
+                                          "%(default)s)")
     p.add_argument("--direction", choices=("forward", "backward", "both"), default="backward",
                    help="walk to later frames, earlier frames, or both (default backward)")
     p.add_argument("--key-index", type=int, default=None, metavar="I",
