@@ -109,13 +109,11 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matri
 
 
 def uniform_laplacian(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
-    """(n, n) graph Laplacian ``A - D`` with unit edge weights (kills constants)."""
-    f = np.asarray(faces, dtype=np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
-    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
-    a = (a + a.T).tocsr()
-    a.data[:] = 1.0
+    """(n, n) graph Laplacian ``A - D`` with unit edge weights (kills constants); ``A`` is
+    :func:`tissuecarto.mesh.vertex_adjacency`."""
+    from .mesh import vertex_adjacency
+
+    a = vertex_adjacency(faces, n_vertices)
     d = np.asarray(a.sum(axis=1)).ravel()
     return (a - sp.diags(d)).tocsr()
 

@@ -253,10 +253,7 @@ class Mesh:
         """(n,) component label per vertex (face-connected); isolated vertices get their own."""
         from scipy.sparse.csgraph import connected_components
 
-        e = self.edges
-        n = self.n_vertices
-        adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-        _, labels = connected_components(adj, directed=False)
+        _, labels = connected_components(self.adjacency(), directed=False)
         return labels
 
     def adjacency(self) -> sp.csr_matrix:

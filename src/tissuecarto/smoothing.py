@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .geometry import cotangent_laplacian, mass_matrix
-from .mesh import Mesh
+from .mesh import Mesh, vertex_adjacency
 
 __all__ = [
     "edge_weights",
@@ -46,14 +46,7 @@ def edge_weights(vertices: np.ndarray, faces: np.ndarray, weights: Weights = "un
     """
     n = len(vertices)
     if weights == "uniform":
-        f = np.asarray(faces, dtype=np.int64)
-        i, j = f.ravel(), np.roll(f, -1, axis=1).ravel()
-        w = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
-        w = (w + w.T).tocsr()
-        w.data[:] = 1.0
-        w.setdiag(0.0)
-        w.eliminate_zeros()
-        return w
+        return vertex_adjacency(faces, n)
     if weights == "cotangent":
         lap = cotangent_laplacian(vertices, faces)
     else:

@@ -32,7 +32,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .geometry import cotangent_laplacian, signed_areas_2d, uniform_laplacian
 from .linsolve import factorize_spd
-from .mesh import Mesh, boundary_edges, unique_edges
+from .mesh import Mesh, boundary_edges, vertex_adjacency
 
 __all__ = [
     "UV_METHODS",
@@ -314,10 +314,7 @@ def uv_islands(mesh: Mesh) -> np.ndarray:
     numbered in order of each island's first face.
     """
     _require_uv(mesh)
-    nuv = len(mesh.uv)
-    e = unique_edges(mesh.uv_faces)
-    g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nuv, nuv))
-    _, lab = connected_components(g, directed=False)
+    _, lab = connected_components(vertex_adjacency(mesh.uv_faces, len(mesh.uv)), directed=False)
     face_lab = lab[mesh.uv_faces[:, 0]]
     _, first = np.unique(face_lab, return_index=True)
     order = np.argsort(first)
