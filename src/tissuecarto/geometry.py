@@ -80,6 +80,8 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     out = np.empty((nv, 3))
     for j in range(3):  # the same sums, in the same order, as np.add.at over the corners
         out[:, j] = np.bincount(idx, weights=np.tile(n[:, j], 3), minlength=nv)
+    # the norm as the wrap has always taken it: np.linalg.norm differs in the last bit, and
+    # the shrink-wrap chain through the midgut amplifies that to other vertex counts from frame 8
     ln = np.sqrt(np.einsum("ij,ij->i", out, out))[:, None]
     return np.divide(out, ln, out=np.zeros_like(out), where=ln > 0)
 
