@@ -59,14 +59,30 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) unit vertex normals: area-weighted sum of adjacent face normals."""
+    """(n, 3) unit vertex normals: area-weighted sum of adjacent face normals.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int
+        Any subset of the faces is allowed: the normals are those of the sums over the faces
+        given (in their order), zero for vertices in none of them. The wrap updates the
+        normals near moved vertices this way, bitwise the same as the full computation.
+
+    Returns
+    -------
+    (n, 3) float64
+        Unit normals (zero where the summed normal vanishes).
+    """
     n = face_cross(vertices, faces)  # length = 2 * area, so the sum is area weighted
     nv = len(vertices)
     idx = np.asarray(faces, dtype=np.int64).T.ravel()  # corner 0 of every face, then 1, 2
     out = np.empty((nv, 3))
     for j in range(3):  # the same sums, in the same order, as np.add.at over the corners
         out[:, j] = np.bincount(idx, weights=np.tile(n[:, j], 3), minlength=nv)
-    ln = np.linalg.norm(out, axis=1, keepdims=True)
+    # the norm as the wrap has always taken it: np.linalg.norm differs in the last bit, and
+    # the shrink-wrap chain through the midgut amplifies that to other vertex counts from frame 8
+    ln = np.sqrt(np.einsum("ij,ij->i", out, out))[:, None]
     return np.divide(out, ln, out=np.zeros_like(out), where=ln > 0)
 
 
@@ -95,13 +111,11 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matri
 
 
 def uniform_laplacian(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
-    """(n, n) graph Laplacian ``A - D`` with unit edge weights (kills constants)."""
-    f = np.asarray(faces, dtype=np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
-    a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
-    a = (a + a.T).tocsr()
-    a.data[:] = 1.0
+    """(n, n) graph Laplacian ``A - D`` with unit edge weights (kills constants); ``A`` is
+    :func:`tissuecarto.mesh.vertex_adjacency`."""
+    from .mesh import vertex_adjacency
+
+    a = vertex_adjacency(faces, n_vertices)
     d = np.asarray(a.sum(axis=1)).ravel()
     return (a - sp.diags(d)).tocsr()
 
