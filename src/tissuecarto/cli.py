@@ -62,7 +62,8 @@ def build_parser(*, full: Collection[str] | None = None) -> argparse.ArgumentPar
     Parameters
     ----------
     full : collection of str, optional
-        The commands whose arguments are added. The others get their name and one-line help
+        The command modules (names with "_" for "-") whose arguments are added. The others
+        get their name and one-line help
         only, which is all that the top-level help and the choice of a command need (adding
         every command's arguments is half the start-up time of ``tissuecarto --help``).
         Default: every command in full.
@@ -154,7 +155,8 @@ def _discard_stdout() -> None:
 
 def _run(argv: Sequence[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser(full={_command_of(argv)} - {None})
+    command = _command_of(argv)  # its module: the name with '-' as '_' (blender-extension)
+    parser = build_parser(full=set() if command is None else {command.replace("-", "_")})
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
