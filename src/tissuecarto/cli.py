@@ -63,9 +63,9 @@ def build_parser(*, full: Collection[str] | None = None) -> argparse.ArgumentPar
     ----------
     full : collection of str, optional
         The command modules (names with "_" for "-") whose arguments are added. The others
-        get their name and one-line help
-        only, which is all that the top-level help and the choice of a command need (adding
-        every command's arguments is half the start-up time of ``tissuecarto --help``).
+        get their name and one-line help only, which is all that the top-level help and the
+        choice of a command need (adding every command's arguments is half the start-up time
+        of ``tissuecarto --help``).
         Default: every command in full.
     """
     from . import commands
