@@ -7,7 +7,8 @@ import warnings
 
 import numpy as np
 
-from tissuecarto import movie
+from tissuecarto import regimes
+from tissuecarto.geometry import SurfaceLocator
 from tissuecarto.registration import register
 from tissuecarto.synthetic import keyframe_uv, synthetic_movie
 
@@ -29,10 +30,10 @@ def test_trimmed_registration_escapes_the_wrong_local_minimum():
 
     T03, _ = register(key, target, scale=True, shear=True, prealign=True,
                       point_to_plane=False, trim=0.3)
-    T, trim = movie._trimmed_registration(key, target, True, True)
-    assert trim in movie._PREALIGN_TRIMS
+    T, trim = regimes.trimmed_registration(key, target, True, True)
+    assert trim in regimes.PREALIGN_TRIMS
     assert median_error(T03) > 1.0
     assert median_error(T) < 0.5
-    loc = movie.SurfaceLocator(target.vertices, target.faces)
-    assert movie._trimmed_score(key.transform(T), target, loc) \
-        <= movie._trimmed_score(key.transform(T03), target, loc)
+    loc = SurfaceLocator(target.vertices, target.faces)
+    assert regimes.trimmed_score(key.transform(T), target, loc) \
+        <= regimes.trimmed_score(key.transform(T03), target, loc)

@@ -10,6 +10,7 @@ Example (paths are relative to the TOML file's folder)::
     # images = ["a.tif", "b.tif"]          #  + times[0], or `times = [3, 5, 8]` explicitly)
     voxel_size = [2.0, 1.0, 1.0]           # µm (z, y, x); optional, overrides the files'
     # axes = "ZCYX"                        # optional, for files without axis metadata
+    # interval = 30.0                      # optional: seconds between frames (movie.tif)
 
     [[keyframes]]                          # one or several
     t = 0
@@ -27,23 +28,12 @@ Example (paths are relative to the TOML file's folder)::
     # [[wrapping.stretch]]                 # a different regime for some frames
     # times = [5, 9]
     # regime = "moebius"
-    # [wrapping.options.shrinkwrap]        # keyword options passed to a regime's step
-    # iterations = 3
-    # pattern = "previous"                 # previous | keyframe | none: slide each wrap
-                                           # along the surface until the image matches that
-                                           # frame's (the surfaces alone leave it undetermined)
-    # pattern_smoothness = 16.0            # µm: how smooth that sliding is (moebius: 12)
-    # pattern_iterations = 3               # Gauss-Newton rounds of it
-    # pattern_intensity = 8.0              # µm | "global": brightness may change along the
-                                           # tissue over this length (local gain and offset
-                                           # solved with the sliding), or only as a whole
+    # [wrapping.options.shrinkwrap]        # a regime's options (tissuecarto.options):
+    # relax = "membrane"                   # every one, its default and meaning:
+    # pattern = "previous"                 #   `tissuecarto movie options`
+    # pattern_smoothness = 16.0
     # [wrapping.options.moebius]
-    # pattern = "keyframe"                 # keyframe | none: the same, to the keyframe's
-                                           # image (6 rounds by default)
-    # pattern_start = "neighbour"          # neighbour | wrap: start from the correction the
-                                           # frame next to it (towards the keyframe) needed
-                                           # (frames aligned in turn), or from its own wrap
-                                           # (frames independent, in parallel)
+    # pattern_start = "neighbour"
 
     [projection]
     grid = 512                             # UV grid steps per side
@@ -52,6 +42,7 @@ Example (paths are relative to the TOML file's folder)::
     normalize = "quantiles"                # quantiles | none
     quantiles = [0.01, 0.99]
     order = 1                              # interpolation order of the volume sampling
+    dtype = "float32"                      # float32 | uint16: how projections are stored
 
     [output]
     folder = "out"
@@ -60,7 +51,8 @@ Example (paths are relative to the TOML file's folder)::
     workers = 2                            # local worker processes (1: serial)
     scheduler = ""                         # a dask.distributed address, e.g. "tcp://h:8786"
 
-Every field is checked on load; an error names the file and the field, e.g.
+Every field is checked on load, the regimes' options too (an unknown key names the accepted
+ones); an error names the file and the field, e.g.
 ``movie.toml: projection.grid: expected an integer >= 2, got 'big'``.
 """
 
@@ -73,6 +65,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError
+from .options import AUTO_ORDER, REGIME_OPTIONS, REGISTER_KINDS, WrapOptions, options_from_table
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -90,9 +83,9 @@ __all__ = [
 ]
 
 REGIMES = ("fixed", "rigid", "shrinkwrap", "moebius", "auto")
-AUTO_ORDER = ("fixed", "rigid", "shrinkwrap", "moebius")
 DIRECTIONS = ("forward", "backward", "both")
-REGISTER = ("affine", "similarity", "rigid", "none")
+DTYPES = ("float32", "uint16")
+_DEFAULT = WrapOptions()
 
 
 @dataclass(frozen=True)
@@ -131,12 +124,15 @@ class MovieConfig:
     keyframes : list of Keyframe
     regime, direction : str
     stretches : list of Stretch
-    fidelity_threshold : float
-        µm.
-    options : dict
-        Regime name -> keyword options for its step function.
+    options : WrapOptions
+        The regime engine's options (registration kind, ``auto`` threshold in µm, each
+        regime's ``[wrapping.options.<regime>]``; :mod:`tissuecarto.options`).
     grid, offsets, channels, normalize, quantiles, order
         Projection parameters.
+    dtype : {'float32', 'uint16'}
+        How the run folder stores projections and the movie.
+    interval : float or None
+        Seconds between frames (movie.tif's calibration), if given.
     output : Path
         The output folder.
     workers : int
@@ -154,18 +150,28 @@ class MovieConfig:
     regime: str = "shrinkwrap"
     direction: str = "forward"
     stretches: list[Stretch] = field(default_factory=list)
-    fidelity_threshold: float = 1.0
-    register: str = "affine"
-    options: dict = field(default_factory=dict)
+    options: WrapOptions = field(default_factory=WrapOptions)
     grid: int = 512
     offsets: tuple[float, ...] = (0.0,)
     channels: tuple[int, ...] = ()
     normalize: str = "quantiles"
     quantiles: tuple[float, float] = (0.01, 0.99)
     order: int = 1
+    dtype: str = "float32"
+    interval: float | None = None
     output: Path = Path("out")
     workers: int = 1
     scheduler: str = ""
+
+    @property
+    def register(self) -> str:
+        """The registration kind (``options.register``)."""
+        return self.options.register
+
+    @property
+    def fidelity_threshold(self) -> float:
+        """µm (``options.fidelity_threshold``)."""
+        return self.options.fidelity_threshold
 
     def regime_of(self, t: int) -> str:
         """The regime of time index ``t`` (the last stretch containing it wins)."""
@@ -357,6 +363,7 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
         raise fr.fail("times", "increasing, distinct time indices", times)
     voxel = fr.numbers("voxel_size", length=3, positive=True)
     axes = fr.str("axes")
+    interval = fr.float("interval", None, positive=True)
     fr.finish()
     meshes = [resolve(p) for p in meshes_s]
     images = [resolve(p) for p in images_s]
@@ -385,8 +392,8 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
     wr = _Fields(top.get("wrapping", {}), "wrapping", origin)
     regime = wr.str("regime", "shrinkwrap", REGIMES)
     direction = wr.str("direction", "forward", DIRECTIONS)
-    thr = wr.float("fidelity_threshold", 1.0, positive=True)
-    register = wr.str("register", "affine", REGISTER)
+    thr = wr.float("fidelity_threshold", _DEFAULT.fidelity_threshold, positive=True)
+    register = wr.str("register", _DEFAULT.register, REGISTER_KINDS)
     stretches = []
     st_raw = wr.get("stretch", [])
     if not isinstance(st_raw, list):
@@ -404,35 +411,15 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
     if not isinstance(opts, dict) or any(not isinstance(v, dict) for v in opts.values()):
         raise wr.fail("options", "tables [wrapping.options.<regime>]", opts)
     for k in opts:
-        if k not in AUTO_ORDER:
+        if k not in REGIME_OPTIONS:
             raise ConfigError(f"{origin}wrapping.options.{k}: unknown regime (expected one of "
-                              f"{', '.join(AUTO_ORDER)})")
-    # pattern alignment (tissuecarto.movie.PATTERN_CHOICES): the moebius regime's frames are
-    # independent, so it aligns to the keyframe only
-    for name, allowed in (("shrinkwrap", ("previous", "keyframe", "none")),
-                          ("moebius", ("keyframe", "none"))):
-        o = opts.get(name, {})
-        pat = o.get("pattern", allowed[0])
-        if pat is not False and pat not in allowed:
-            raise ConfigError(f"{origin}wrapping.options.{name}.pattern: expected "
-                              f"{' or '.join(repr(a) for a in allowed)}, got {pat!r}")
-        sm = o.get("pattern_smoothness", 12.0)
-        if isinstance(sm, bool) or not isinstance(sm, (int, float)) or not sm > 0:
-            raise ConfigError(f"{origin}wrapping.options.{name}.pattern_smoothness: expected a "
-                              f"length in µm > 0, got {sm!r}")
-        it = o.get("pattern_iterations", 3)
-        if isinstance(it, bool) or not isinstance(it, int) or it < 1:
-            raise ConfigError(f"{origin}wrapping.options.{name}.pattern_iterations: expected an "
-                              f"integer >= 1, got {it!r}")
-        gi = o.get("pattern_intensity", 8.0)
-        if gi != "global" and (isinstance(gi, bool) or not isinstance(gi, (int, float))
-                               or not gi > 0):
-            raise ConfigError(f"{origin}wrapping.options.{name}.pattern_intensity: expected a "
-                              f"length in µm > 0 or \"global\", got {gi!r}")
-    st = opts.get("moebius", {}).get("pattern_start", "neighbour")
-    if st not in ("neighbour", "wrap"):
-        raise ConfigError(f"{origin}wrapping.options.moebius.pattern_start: expected "
-                          f"'neighbour' or 'wrap', got {st!r}")
+                              f"{', '.join(REGIME_OPTIONS)})")
+    try:
+        options = WrapOptions(register=register, fidelity_threshold=thr,
+                              **{k: options_from_table(REGIME_OPTIONS[k], opts.get(k))
+                                 for k in REGIME_OPTIONS})
+    except ConfigError as exc:
+        raise ConfigError(f"{origin}{exc}") from None
     wr.finish()
 
     # ---- projection
@@ -451,6 +438,7 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
     order = pr.int("order", 1, minimum=0)
     if order > 5:
         raise pr.fail("order", "an interpolation order 0..5", order)
+    dtype = pr.str("dtype", "float32", DTYPES)
     pr.finish()
 
     # ---- output and run
@@ -475,8 +463,8 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
         source=Path(source) if source is not None else None, times=list(times), meshes=meshes,
         images=images, voxel_size=tuple(float(v) for v in voxel) if voxel else None,
         axes=axes, keyframes=keyframes, regime=regime, direction=direction,
-        stretches=stretches, fidelity_threshold=thr, register=register,
-        options={k: dict(v) for k, v in opts.items()},
+        stretches=stretches, options=options,
         grid=grid, offsets=tuple(float(o) for o in offsets), channels=tuple(channels),
-        normalize=normalize, quantiles=(float(q[0]), float(q[1])), order=order,
+        normalize=normalize, quantiles=(float(q[0]), float(q[1])), order=order, dtype=dtype,
+        interval=interval,
         output=resolve(folder), workers=workers, scheduler=scheduler)

@@ -1,0 +1,770 @@
+"""The regime engine: how one frame of a movie is wrapped, and in which order the frames go.
+
+Every front end runs this module: :func:`tissuecarto.propagation.propagate`, ``tissuecarto
+wrap``, ``tissuecarto movie run``, the napari step widget. A regime on one frame is a chain
+of small steps, each a function here:
+
+- :func:`register_then_wrap`: ICP of the start onto the frame, then a shrink-wrap;
+- :func:`run_step`: the regime's own step (:data:`tissuecarto.propagation.METHODS`);
+- :func:`moebius_candidates`: the Moebius map and two registered alternatives, the least
+  distorted kept;
+- :func:`relax`: tangential relaxation towards the registered start;
+- :func:`align_pattern` and :func:`alignment_start`: sliding the wrap along the surface
+  until the image matches a reference frame's.
+
+:func:`wrap_frame` runs them for one regime (``auto``: the first of ``fixed, rigid,
+shrinkwrap, moebius`` whose fidelity is within the threshold) and :func:`frame_report`
+measures the result. :func:`plan_frames` says where each frame starts from, and
+:func:`wrap_frames` runs a whole plan (independent frames on an executor, chained ones in
+turn). Options are the typed dataclasses of :mod:`tissuecarto.options`.
+
+A step that cannot run is a :class:`StepSkippedWarning` and an entry in the frame report's
+``skipped`` (step -> reason); ``steps`` lists the ones that ran.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .geometry import SurfaceLocator
+from .mesh import Mesh
+from .options import AUTO_ORDER, REGISTER_KINDS, PatternOptions, RelaxOptions, WrapOptions
+
+__all__ = [
+    "AUTO_ORDER",
+    "FrameRun",
+    "FrameWrap",
+    "StepSkippedWarning",
+    "VolumeSource",
+    "align_frame",
+    "align_pattern",
+    "alignment_start",
+    "fidelity_score",
+    "frame_report",
+    "is_chained",
+    "jsonable",
+    "moebius_candidates",
+    "plan_frames",
+    "register_then_wrap",
+    "relax",
+    "run_step",
+    "trimmed_registration",
+    "trimmed_score",
+    "wrap_frame",
+    "wrap_frames",
+]
+
+ICP_TIE = 1.02  # chained ICP: residuals this close fit equally well (see register_then_wrap)
+_AFFINE = {"affine": (True, True), "similarity": (True, False), "rigid": (False, False)}
+assert set(_AFFINE) | {"none"} == set(REGISTER_KINDS)
+PREALIGN_TRIMS = (0.2, 0.3, 0.4)  # moebius: fractions of worst ICP matches ignored, in turn
+SCORE_KEEP = 0.7  # the fraction of closest distances that scores a trimmed registration
+
+
+class StepSkippedWarning(UserWarning):
+    """A step of a regime could not run on a frame (the reason is in the frame report)."""
+
+
+def _skip(extra: dict, step: str, reason: str, warn: bool = True) -> dict:
+    if warn:
+        warnings.warn(f"{step} skipped: {reason}", StepSkippedWarning, stacklevel=3)
+    return dict(extra, skipped=dict(extra.get("skipped") or {}, **{step: reason}))
+
+
+def _ran(extra: dict, step: str) -> dict:
+    return dict(extra, steps=list(extra.get("steps") or []) + [step])
+
+
+def _same_faces(a: Mesh, b: Mesh) -> bool:
+    return a.faces.shape == b.faces.shape and np.array_equal(a.faces, b.faces)
+
+
+# ------------------------------------------------------------------------------ planning
+def is_chained(regime: str) -> bool:
+    """Whether a regime's frames start from the neighbouring frame's wrap (``auto``: yes)."""
+    from .propagation import METHODS
+
+    if regime == "auto":
+        return True
+    if regime not in METHODS:
+        raise ValueError(f"unknown propagation method {regime!r}; choose from "
+                         f"{sorted(METHODS)}")
+    return METHODS[regime].chained
+
+
+def plan_frames(times: list[int], keys: list[int], regimes: dict[int, str],
+                direction: str = "both") -> dict[int, tuple[int, int | None]]:
+    """For every time index: (keyframe time, source time), where source is the neighbouring
+    frame a chained regime starts from (None: start from the keyframe).
+
+    Parameters
+    ----------
+    times : list of int
+        Frame time indices, increasing.
+    keys : list of int
+        Keyframe time indices (a subset of ``times``).
+    regimes : dict
+        Regime per time index.
+    direction : {'forward', 'backward', 'both'}
+        ``both``: the nearer keyframe (ties to the earlier); ``forward``: the nearest at or
+        before the frame (frames before the first keyframe: the first); ``backward``: the
+        nearest at or after it (frames after the last: the last).
+    """
+    if direction not in ("forward", "backward", "both"):
+        raise ValueError(f"direction must be 'forward', 'backward' or 'both', got {direction!r}")
+    keys = sorted(keys)
+    pos = {t: i for i, t in enumerate(times)}
+    out: dict[int, tuple[int, int | None]] = {}
+    for t in times:
+        if t in keys:
+            out[t] = (t, None)
+            continue
+        before = [k for k in keys if k < t]
+        after = [k for k in keys if k > t]
+        if direction == "forward":
+            k = before[-1] if before else after[0]
+        elif direction == "backward":
+            k = after[0] if after else before[-1]
+        else:
+            cands = ([before[-1]] if before else []) + ([after[0]] if after else [])
+            k = min(cands, key=lambda c: (abs(pos[c] - pos[t]), c))
+        src = times[pos[t] - (1 if k < t else -1)]
+        out[t] = (k, src if is_chained(regimes[t]) else None)
+    return out
+
+
+# ------------------------------------------------------------------------------ measures
+def fidelity_score(fid: dict) -> float:
+    """A frame's fit in one number: the larger p95 distance of the two ways (µm)."""
+    return max(fid["target_to_wrapped"]["p95"], fid["wrapped_to_target"]["p95"])
+
+
+def _distortion_p95(mesh: Mesh, keyframe: Mesh) -> float:
+    from .metrics import area_distortion
+
+    if mesh.faces.shape != keyframe.faces.shape:
+        return float("inf")
+    d = np.abs(area_distortion(mesh, keyframe))
+    d = d[np.isfinite(d)]
+    return float(np.percentile(d, 95)) if d.size else 0.0
+
+
+def trimmed_score(mesh: Mesh, target: Mesh, locator: SurfaceLocator,
+                  keep: float = SCORE_KEEP) -> float:
+    """Symmetric trimmed distance (µm): the mean of the smallest ``keep`` fraction of the
+    mesh->target distances plus the same for target->mesh. The parts that changed shape most
+    (a deep constriction) are left out both ways, so registrations made with different trims
+    compare on an equal footing."""
+    d1 = np.sort(locator.distance(mesh.vertices))
+    d2 = np.sort(SurfaceLocator(mesh.vertices, mesh.faces).distance(target.vertices))
+    return float(d1[:max(int(keep * len(d1)), 1)].mean() + d2[:max(int(keep * len(d2)), 1)].mean())
+
+
+# ------------------------------------------------------------------------------ registration
+def trimmed_registration(keyframe: Mesh, target: Mesh, scale: bool, shear: bool
+                         ) -> tuple[np.ndarray, float]:
+    """Trimmed ICP of the keyframe onto the target from the inertia prealignment, for each trim
+    of ``PREALIGN_TRIMS``; the transform with the lowest :func:`trimmed_score` is kept (a trim
+    that suits the frame's change of shape, and a guard against an ICP that ends in a wrong
+    local minimum, e.g. turned about the long axis of a nearly symmetric shape).
+
+    Returns
+    -------
+    T : (4, 4) float64
+    trim : float
+        The trim that produced it.
+    """
+    from .registration import register as register_fn
+
+    locator = SurfaceLocator(target.vertices, target.faces)
+    best = None
+    for trim in PREALIGN_TRIMS:
+        T, _ = register_fn(keyframe, target, scale=scale, shear=shear, prealign=True,
+                           point_to_plane=False, trim=trim)
+        score = trimmed_score(keyframe.transform(T), target, locator)
+        if best is None or score < best[0]:
+            best = (score, np.asarray(T, dtype=np.float64), float(trim))
+    return best[1], best[2]
+
+
+def _icp(start: Mesh, target: Mesh, kind: str, initial: np.ndarray | None,
+         trim: float | None) -> tuple[np.ndarray, dict]:
+    """Point-to-point ICP of ``start`` onto ``target`` (point-to-plane leaves sliding along the
+    surface unconstrained, and that sliding is the drift a movie must avoid)."""
+    from .registration import register
+
+    scale, shear = _AFFINE[kind]
+    if initial is not None:
+        return register(start, target, scale=scale, shear=shear, initial=initial,
+                        point_to_plane=False, trim=trim)
+    # consecutive frames are close: ICP from the identity, and from the inertia alignment
+    # nearest the identity (a fast turn); the identity's where both fit equally well: about
+    # the long axis of a nearly axisymmetric shape the inertia axes are arbitrary, and the
+    # roll that comes with them is invisible to the surfaces (the pattern turns instead)
+    T, info = register(start, target, scale=scale, shear=shear, initial=np.eye(4),
+                       point_to_plane=False)
+    T2, info2 = register(start, target, scale=scale, shear=shear, prealign=True,
+                         choose="minimal", point_to_plane=False)
+    if info["residual_mean"] > ICP_TIE * info2["residual_mean"]:
+        T, info = T2, info2
+    return T, info
+
+
+def register_then_wrap(start: Mesh, target: Mesh, keyframe: Mesh, options: WrapOptions,
+                       initial: np.ndarray | None = None, trim: float | None = None
+                       ) -> tuple[Mesh, dict]:
+    """Register ``start`` onto ``target`` (``options.register`` kind; ICP from ``initial``,
+    default the identity and a prealignment; ``trim``: the fraction of worst matches
+    ignored), then shrink-wrap the registered mesh onto the target."""
+    T, info = _icp(start, target, options.register, initial, trim)
+    wrapped, extra = run_step("shrinkwrap", start.transform(T), target, keyframe, options)
+    extra = dict(extra, registration={"kind": options.register,
+                                      "transform": np.asarray(T).tolist(),
+                                      "residual_mean": info.get("residual_mean")})
+    return wrapped, _ran(extra, "register")
+
+
+# ------------------------------------------------------------------------------ steps
+def run_step(regime: str, source: Mesh, target: Mesh, keyframe: Mesh, options: WrapOptions
+             ) -> tuple[Mesh, dict]:
+    """A regime's bare step (``fixed``, ``rigid``, ``shrinkwrap``, ``moebius``) with its typed
+    options. A step that flipped edges (the Delaunay cleanup of shrink-wrapping) gets the
+    source's connectivity back: a movie needs the keyframe's in every frame."""
+    from .propagation import step_function
+
+    step = step_function(regime)
+    kwargs = options.regime(regime).step_kwargs() if regime != "fixed" else {}
+    wrapped, extra = step(source, target, keyframe=keyframe, **kwargs)
+    extra = _ran(dict(extra), regime)
+    if wrapped.n_vertices == source.n_vertices and wrapped.faces.shape == source.faces.shape \
+            and not np.array_equal(wrapped.faces, source.faces):
+        n = int(np.count_nonzero(np.any(np.sort(wrapped.faces, 1) != np.sort(source.faces, 1),
+                                        axis=1)))
+        wrapped = wrapped.replace(faces=source.faces, uv=source.uv, uv_faces=source.uv_faces)
+        extra["connectivity_restored_faces"] = n
+    return wrapped, extra
+
+
+def relax(mesh: Mesh, extra: dict, start: Mesh, keyframe: Mesh, target: Mesh,
+          options: RelaxOptions) -> tuple[Mesh, dict]:
+    """Tangential relaxation of a registered-then-wrapped mesh
+    (:func:`tissuecarto.relax.relax_on_surface`) with the registered ``start`` as rest shape
+    (moebius: the keyframe, so frames stay independent; shrinkwrap: the previous frame's
+    wrap). It undoes part of the tangential sliding of closest-point fitting."""
+    if options.energy == "none":
+        return mesh, _skip(extra, "relax", "relax = 'none'", warn=False)
+    if not (_same_faces(mesh, keyframe) and _same_faces(mesh, start)):
+        return mesh, _skip(extra, "relax", "the wrap's faces differ from its start's")
+    from .relax import relax_on_surface
+
+    T = np.asarray(extra["registration"]["transform"], dtype=np.float64)
+    # anchor: a pull towards the wrap, so the relaxation corrects where the wrap slid (a
+    # constriction) without spreading that correction over the whole surface
+    relaxed, rep = relax_on_surface(mesh, start.transform(T), target,
+                                    iterations=options.iterations, anchor=options.anchor,
+                                    energy=options.energy)
+    return relaxed, _ran(dict(extra, relax=dict(rep, energy=options.energy)), "relax")
+
+
+def moebius_candidates(target: Mesh, keyframe: Mesh, options: WrapOptions
+                       ) -> tuple[Mesh, dict]:
+    """The moebius regime: the Moebius map from the keyframe; then, unless ``register ==
+    'none'``, two registered alternatives: a transform fitted to its correspondences seeds an
+    ICP of the keyframe and a shrink-wrap; and a trimmed ICP from the inertia prealignment, a
+    shrink-wrap and a relaxation towards the registered keyframe, considered only where its
+    fidelity is within 1.5x (+ 0.05 µm) of the Moebius wrap's. The one with the lowest area
+    distortion (p95 of the |log2 area ratio| to the keyframe) is kept. Every candidate starts
+    from the keyframe, so frames stay independent."""
+    from .metrics import fidelity
+    from .registration import procrustes
+
+    wrapped, extra = run_step("moebius", keyframe, target, keyframe, options)
+    if options.register == "none" or wrapped.n_vertices != keyframe.n_vertices:
+        return wrapped, extra
+    scale, shear = _AFFINE[options.register]
+    T0 = procrustes(keyframe.vertices, wrapped.vertices, scale=scale, shear=shear)
+    alt, alt_extra = register_then_wrap(keyframe, target, keyframe, options, T0)
+    # trimmed: the parts that changed shape most (a deep constriction) do not pull the
+    # global transform; it competes only where it fits the target about as well as the
+    # Moebius wrap (a wrong inertia alignment of a nearly symmetric shape, or a bend, leaves
+    # it off the surface)
+    T1, trim1 = trimmed_registration(keyframe, target, scale, shear)
+    alt1, alt1_extra = register_then_wrap(keyframe, target, keyframe, options, T1, trim1)
+    alt1, alt1_extra = relax(alt1, alt1_extra, keyframe, keyframe, target,
+                             options.moebius.relax_options())
+    f0 = fidelity_score(fidelity(wrapped, target).as_dict())
+    f2 = fidelity_score(fidelity(alt1, target).as_dict())
+    d0, d1 = _distortion_p95(wrapped, keyframe), _distortion_p95(alt, keyframe)
+    d2 = _distortion_p95(alt1, keyframe) if f2 <= 1.5 * f0 + 0.05 else float("inf")
+    best = int(np.argmin([d0, d1, d2]))
+    extra = dict(extra, refined_by_registration=bool(best > 0),
+                 fidelity_p95={"moebius": f0, "prealigned": f2},
+                 registration_start=["moebius", "moebius_fit", "prealign"][best],
+                 distortion_p95={"moebius": d0, "registered": d1, "prealigned": d2})
+    if best:
+        a, a_extra = (alt, alt_extra) if best == 1 else (alt1, alt1_extra)
+        a_extra = dict(a_extra, steps=["moebius"] + list(a_extra.get("steps") or []))
+        wrapped, extra = a, dict(a_extra, **{k: v for k, v in extra.items()
+                                             if k not in a_extra})
+    return wrapped, extra
+
+
+def run_regime(regime: str, source: Mesh, target: Mesh, keyframe: Mesh,
+               options: WrapOptions) -> tuple[Mesh, dict]:
+    """One regime (not ``auto``) on one frame, with its registration and relaxation; the
+    pattern alignment comes after (:func:`frame_report`)."""
+    if regime == "moebius":
+        return moebius_candidates(target, keyframe, options)
+    if regime == "shrinkwrap" and options.register != "none":
+        wrapped, extra = register_then_wrap(source, target, keyframe, options)
+        return relax(wrapped, extra, source, keyframe, target,
+                     options.shrinkwrap.relax_options())
+    return run_step(regime, source if is_chained(regime) else keyframe, target, keyframe,
+                    options)
+
+
+# ------------------------------------------------------------------------------ pattern
+Pattern = tuple  # (volume of this frame, reference wrap, reference frame's volume)
+
+
+def align_pattern(mesh: Mesh, extra: dict, target: Mesh, options: PatternOptions,
+                  pattern: Pattern | None, start: Mesh | None = None) -> tuple[Mesh, dict]:
+    """Slide ``mesh`` (or ``start``, same connectivity) along ``target`` until this frame's
+    image matches the reference's (:func:`tissuecarto.stabilize.align_to_pattern`)."""
+    if pattern is None:
+        return mesh, extra
+    volume, ref_mesh, ref_volume = pattern
+    if not _same_faces(mesh, ref_mesh):
+        return mesh, _skip(extra, "pattern", "the wrap's faces differ from its reference's")
+    from .stabilize import align_to_pattern
+
+    aligned, rep = align_to_pattern(mesh if start is None else start, volume, ref_mesh,
+                                    ref_volume, target, iterations=options.iterations,
+                                    smoothness=options.smoothness,
+                                    intensity_smoothness=options.intensity_smoothness)
+    if start is not None:
+        rep = dict(rep, start="neighbour")
+    return aligned, _ran(dict(extra, pattern=rep), "pattern")
+
+
+def alignment_start(own: Mesh, aligned: Mesh, unaligned: Mesh, target: Mesh,
+                    pattern: Pattern) -> tuple[Mesh | None, dict]:
+    """Where a warm-started Moebius frame's alignment starts (``pattern_start =
+    'neighbour'``).
+
+    Candidates: the frame's own wrap ``own``; the neighbour's correction carried over by the
+    two frames' wraps (:func:`tissuecarto.stabilize.carry_alignment`), as good as those two
+    wraps agree; the neighbour's aligned wrap ``aligned`` registered (similarity) onto
+    ``target``, as good as the motion between the frames is rigid. The one whose image
+    matches the keyframe's best (:func:`tissuecarto.stabilize.pattern_mismatch`) is kept.
+
+    Returns
+    -------
+    start : Mesh or None
+        None: the frame's own wrap.
+    report : dict
+        ``chosen`` and each candidate's ``mismatch``.
+    """
+    from .registration import rigid_step
+    from .stabilize import carry_alignment, pattern_mismatch
+
+    volume, ref_mesh, ref_volume = pattern
+    cands: dict[str, Mesh] = {"own": own}
+    if not all(np.array_equal(m.faces, own.faces) for m in (aligned, unaligned, ref_mesh)):
+        return None, {"chosen": "own", "mismatch": {}}
+    loc = SurfaceLocator(target.vertices, target.faces)
+    cands["carried"] = carry_alignment(aligned, unaligned, own, target, locator=loc)
+    try:
+        moved = rigid_step(aligned, target, scale=True)[0]
+        cands["registered"] = moved.with_vertices(loc.query(moved.vertices)[2])
+    except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - degenerate input
+        pass
+    mismatch = {k: pattern_mismatch(m, volume, ref_mesh, ref_volume) for k, m in cands.items()}
+    chosen = min(mismatch, key=lambda k: (mismatch[k], k != "own"))
+    return (None if chosen == "own" else cands[chosen]), {"chosen": chosen,
+                                                          "mismatch": mismatch}
+
+
+# ------------------------------------------------------------------------------ one frame
+def jsonable(x: Any) -> Any:
+    """``x`` with numpy values as Python ones and large arrays as a short note."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist() if x.size <= 64 else f"<array {x.shape}>"
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    if isinstance(x, (str, int, float, bool)) or x is None:
+        return x
+    return str(x)
+
+
+def frame_report(wrapped: Mesh, extra: dict, regime: str, target: Mesh, keyframe: Mesh,
+                 fid: dict | None = None, t0: float | None = None) -> tuple[Mesh, dict]:
+    """A frame's measures and report (every frame's, the keyframe's too).
+
+    Returns the mesh (with the keyframe's UV map where the step dropped it) and the report:
+    ``regime``, ``fidelity`` (both ways, µm), ``score``, ``flipped_uv``, ``distortion`` (log2
+    area ratio to the keyframe: median and p95 of its absolute value; None where the faces
+    differ), ``n_vertices``, ``seconds``, ``steps`` (those that ran), ``skipped`` (step ->
+    reason) and ``step`` (the steps' own reports).
+    """
+    from .metrics import area_distortion, fidelity, flipped_uv_triangles
+
+    if fid is None:
+        fid = fidelity(wrapped, target).as_dict()
+    if wrapped.uv is None:
+        wrapped = wrapped.replace(uv=keyframe.uv, uv_faces=keyframe.uv_faces)
+    distortion = None  # a step that refined the mesh has no face-to-face reference
+    if _same_faces(wrapped, keyframe):
+        dist = np.abs(area_distortion(wrapped, keyframe))
+        dist = dist[np.isfinite(dist)]
+        if dist.size:
+            distortion = {"median": float(np.median(dist)),
+                          "p95": float(np.percentile(dist, 95))}
+    extra = dict(extra)
+    steps, skipped = extra.pop("steps", []), extra.pop("skipped", {})
+    report = {"regime": regime, "fidelity": fid, "score": fidelity_score(fid),
+              "flipped_uv": int(np.count_nonzero(flipped_uv_triangles(wrapped))),
+              "distortion": distortion, "n_vertices": int(wrapped.n_vertices),
+              "seconds": 0.0 if t0 is None else time.perf_counter() - t0,
+              "steps": list(steps), "skipped": dict(skipped), "step": jsonable(extra)}
+    return wrapped, report
+
+
+def _choose_regime(regime: str, source: Mesh, target: Mesh, keyframe: Mesh,
+                   options: WrapOptions) -> tuple[str, Mesh, dict, dict, dict]:
+    """The regime's wrap (``auto``: the first candidate within the fidelity threshold, else
+    the best): (regime used, mesh, extra, fidelity, tried)."""
+    from .metrics import fidelity
+
+    best, tried = None, {}
+    for r in (AUTO_ORDER if regime == "auto" else (regime,)):
+        t1 = time.perf_counter()
+        wrapped, extra = run_regime(r, source, target, keyframe, options)
+        fid = fidelity(wrapped, target).as_dict()
+        score = fidelity_score(fid)
+        tried[r] = {"score": score, "seconds": time.perf_counter() - t1}
+        if best is None or score < best[2]:
+            best = (r, wrapped, score, fid, extra)
+        if score <= options.fidelity_threshold:
+            break
+    r, wrapped, _, fid, extra = best  # type: ignore[misc]
+    return r, wrapped, extra, fid, tried
+
+
+def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
+               options: WrapOptions | None = None, pattern: Pattern | None = None
+               ) -> tuple[Mesh, dict]:
+    """Wrap one frame: the regime's steps, its pattern alignment, its report.
+
+    Parameters
+    ----------
+    source : Mesh
+        Where a chained regime starts (the neighbouring frame's result, or the keyframe).
+    target : Mesh
+        The frame's surface.
+    keyframe : Mesh
+        The keyframe (UV map); unchained regimes start from it.
+    regime : {'fixed', 'rigid', 'shrinkwrap', 'moebius', 'auto'}
+    options : WrapOptions, optional
+    pattern : (Volume, Mesh, Volume), optional
+        This frame's volume, a reference wrap (same connectivity: the previous frame's result
+        or the keyframe) and the reference frame's volume: the wrap (``auto``: the one it
+        chose, unless Moebius, whose reference is the keyframe) is then slid along the target
+        until the image pattern matches the reference's.
+
+    Returns
+    -------
+    mesh : Mesh
+        The wrapped mesh (keyframe connectivity and UV map).
+    report : dict
+        :func:`frame_report`'s, plus ``tried`` (auto: each regime's score and seconds).
+    """
+    options = options or WrapOptions()
+    t0 = time.perf_counter()
+    r, wrapped, extra, fid, tried = _choose_regime(regime, source, target, keyframe, options)
+    if pattern is not None and (r != "moebius" or regime == "moebius"):
+        wrapped, extra = align_pattern(wrapped, extra, target, options.pattern_options(regime),
+                                       pattern)
+        if "pattern" in extra:
+            fid = None  # moved: measure again
+    wrapped, report = frame_report(wrapped, extra, r, target, keyframe, fid, t0)
+    if regime == "auto":
+        report["tried"] = tried
+    return wrapped, report
+
+
+def align_frame(wrapped: Mesh, report: dict, target: Mesh, keyframe: Mesh,
+                options: WrapOptions, pattern: Pattern, start: Mesh | None = None
+                ) -> tuple[Mesh, dict]:
+    """The pattern alignment of a Moebius frame already wrapped by :func:`wrap_frame` without
+    one (its alignment starts from its neighbour's: ``pattern_start = 'neighbour'``); from
+    ``start`` when given. Returns the mesh and report as :func:`wrap_frame` does; the seconds
+    add up both steps."""
+    t0 = time.perf_counter() - float(report.get("seconds") or 0.0)
+    extra = dict(report.get("step") or {}, steps=report.get("steps") or [],
+                 skipped=report.get("skipped") or {})
+    wrapped, extra = align_pattern(wrapped, extra, target, options.pattern_options("moebius"),
+                                   pattern, start)
+    return frame_report(wrapped, extra, report["regime"], target, keyframe, None, t0)
+
+
+# ------------------------------------------------------------------------------ the frames
+class VolumeSource:
+    """The images of a movie's frames for pattern alignment: volumes in memory or file paths
+    read on demand (the last few kept). Picklable without its cache, so a worker task can
+    carry it and read its own frames.
+
+    Parameters
+    ----------
+    images : dict
+        Time index -> :class:`tissuecarto.io.volumes.Volume` or a path.
+    axes, voxel_size
+        For files (see :func:`tissuecarto.io.volumes.read_volume`).
+    channels : sequence of int
+        The channels used (empty: all).
+    """
+
+    def __init__(self, images: dict, *, axes: str | None = None, voxel_size=None,
+                 channels: Iterable[int] = ()):
+        self.images, self.axes, self.voxel_size = dict(images), axes, voxel_size
+        self.channels = list(channels)
+        self._cache: dict = {}
+
+    def __getstate__(self):
+        return dict(self.__dict__, _cache={})
+
+    def identity(self, t: int) -> Any:
+        """What frame t's image is, for a hash (a path's size and mtime)."""
+        import os
+        from pathlib import Path
+
+        im = self.images[t]
+        if isinstance(im, (str, os.PathLike)):
+            st = os.stat(im)
+            return {"path": str(Path(im).resolve()), "size": st.st_size,
+                    "mtime_ns": st.st_mtime_ns}
+        return f"<volume {id(im)}>"
+
+    def __call__(self, t: int):
+        """Frame t's volume (its channels), in memory."""
+        if t not in self._cache:
+            im = self.images[t]
+            if not hasattr(im, "data"):
+                from .io.volumes import read_volume
+
+                im = read_volume(im, axes=self.axes, voxel_size=self.voxel_size)
+            data = np.asarray(im.data)
+            v = im.replace(data=data[self.channels] if self.channels else data)
+            while len(self._cache) >= 3:  # this frame, its reference, the keyframe
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[t] = v
+        return self._cache[t]
+
+
+@dataclass(frozen=True)
+class FrameWrap:
+    """How one frame is wrapped: its keyframe, the frame it starts from (None: the keyframe),
+    its regime."""
+
+    t: int
+    keyframe: int
+    source: int | None
+    regime: str
+
+
+def pattern_frame(f: FrameWrap, options: WrapOptions, have_images: bool = True
+                  ) -> tuple[str, int] | None:
+    """(kind, the frame whose image frame f is aligned to), or None."""
+    if not have_images or f.t == f.keyframe:
+        return None
+    kind = options.pattern_options(f.regime).reference
+    if kind == "none" or (kind == "previous" and f.source is None):
+        return None
+    return kind, (f.source if kind == "previous" else f.keyframe)
+
+
+def warm_starts(frames: dict[int, FrameWrap], times: list[int], options: WrapOptions,
+                have_images: bool = True) -> dict[int, int]:
+    """Moebius frames whose alignment to the keyframe's pattern starts from the neighbouring
+    frame's (``pattern_start = 'neighbour'``): frame -> that neighbour (towards the
+    keyframe)."""
+    popt = options.pattern_options("moebius")
+    if not have_images or popt.start != "neighbour" or popt.reference != "keyframe":
+        return {}
+    pos = {t: i for i, t in enumerate(times)}
+    return {t: times[pos[t] - (1 if f.keyframe < t else -1)] for t, f in frames.items()
+            if f.regime == "moebius" and t != f.keyframe}
+
+
+def _record_warnings(fn: Callable, *args) -> tuple[Any, list[dict]]:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = fn(*args)
+    return out, [{"category": w.category.__name__, "message": str(w.message)} for w in caught]
+
+
+def _wrap_task(source: Mesh, target: Mesh, keyframe: Mesh, regime: str, options: WrapOptions,
+               pattern: tuple | None) -> tuple[Mesh, dict]:
+    """One frame's wrap in a worker. ``pattern``: (VolumeSource, t, reference t) for an
+    independent frame (the keyframe is the reference wrap; the volumes are read here, so a
+    task carries file names, not images), or a ready (Volume, Mesh, Volume). Warnings are
+    recorded in the report's ``warnings``."""
+    if pattern is not None and isinstance(pattern[0], VolumeSource):
+        vs, t, ref = pattern
+        pattern = (vs(t), keyframe, vs(ref))
+    (mesh, rep), caught = _record_warnings(wrap_frame, source, target, keyframe, regime,
+                                           options, pattern)
+    return mesh, dict(rep, warnings=caught)
+
+
+def _keyframe_report(key: Mesh, target: Mesh) -> tuple[Mesh, dict]:
+    mesh, rep = frame_report(key, {"steps": [], "skipped": {}}, "keyframe", target, key)
+    return mesh, dict(rep, warnings=[])
+
+
+class FrameRun:
+    """A plan's frames being wrapped, in two phases (:func:`wrap_frames` runs both).
+
+    - :meth:`independent`: the keyframes, then the frames that start from their keyframe, on
+      an executor;
+    - :meth:`in_turn`: walking away from each keyframe, the Moebius alignments that start
+      from their neighbour's, then the chained frames, each from its neighbour's wrap.
+
+    ``result`` maps each time index to (mesh, report). Parameters: see :func:`wrap_frames`.
+    """
+
+    def __init__(self, frames: list[FrameWrap], targets: dict[int, Mesh],
+                 keyframes: dict[int, Mesh], options: WrapOptions, *,
+                 times: list[int] | None = None, volumes: VolumeSource | None = None,
+                 done: dict | None = None,
+                 on_wrapped: Callable[[int, Mesh, dict], None] | None = None):
+        self.frames = {f.t: f for f in frames}
+        self.times = list(times or sorted(self.frames))
+        self.pos = {t: i for i, t in enumerate(self.times)}
+        self.targets, self.keyframes, self.options = targets, keyframes, options
+        self.volumes, self.on_wrapped = volumes, on_wrapped
+        self.result: dict[int, tuple[Mesh, dict]] = dict(done or {})
+        self.warm = warm_starts(self.frames, self.times, options, volumes is not None)
+        self.todo = [t for t in self.times if t in self.frames and t not in self.result]
+        self.unaligned: dict[int, tuple[Mesh, dict]] = {}
+        self.need: set[int] = set()
+
+    def _finish(self, t: int, mesh: Mesh, rep: dict) -> None:
+        self.result[t] = (mesh, rep)
+        if self.on_wrapped is not None:
+            self.on_wrapped(t, mesh, rep)
+
+    def _reference(self, t: int) -> int | None:
+        choice = pattern_frame(self.frames[t], self.options, self.volumes is not None)
+        return None if choice is None else choice[1]
+
+    def _pattern(self, t: int) -> Pattern | None:
+        ref = self._reference(t)
+        return None if ref is None else (self.volumes(t), self.result[ref][0], self.volumes(ref))
+
+    def _away(self, ts) -> list[int]:
+        """``ts`` in order of distance from their keyframes."""
+        return sorted(ts, key=lambda t: abs(self.pos[t] - self.pos[self.frames[t].keyframe]))
+
+    def independent_frames(self) -> list[int]:
+        """The frames :meth:`independent` computes (keyframes excluded)."""
+        fr = self.frames
+        indep = [t for t in self.todo if t != fr[t].keyframe and fr[t].source is None]
+        # the neighbours warm-started frames start from, whose own wraps were loaded: their
+        # unaligned wraps are needed again
+        self.need = {self.warm[t] for t in indep if t in self.warm
+                     and self.warm[t] in self.warm} - set(indep)
+        return indep + sorted(self.need)
+
+    def independent(self, executor=None) -> None:
+        """Keyframes, then the frames that start from their keyframe (the warm-started
+        Moebius frames without their alignment)."""
+        from .parallel import SerialExecutor
+
+        for t in [t for t in self.todo if t == self.frames[t].keyframe]:
+            self._finish(t, *_keyframe_report(self.keyframes[t], self.targets[t]))
+        indep = self.independent_frames()
+        tasks = []
+        for t in indep:
+            key = self.keyframes[self.frames[t].keyframe]
+            ref = self._reference(t)
+            pat = None if ref is None or t in self.warm else (self.volumes, t, ref)
+            tasks.append((key, self.targets[t], key, self.frames[t].regime, self.options, pat))
+        for i, (mesh, rep) in (executor or SerialExecutor()).run(_wrap_task, tasks):
+            t = indep[i]
+            if t in self.warm:
+                self.unaligned[t] = (mesh, rep)
+            else:
+                self._finish(t, mesh, rep)
+
+    def in_turn(self) -> None:
+        """The warm-started alignments, then the chained frames, walking away from the
+        keyframes."""
+        for t in self._away(t for t in self.unaligned if t not in self.need):
+            f, (mesh, rep) = self.frames[t], self.unaligned[t]
+            n, pat = self.warm[t], self._pattern(t)
+            start = None
+            if n in self.unaligned and n in self.result:
+                start, choice = alignment_start(mesh, self.result[n][0], self.unaligned[n][0],
+                                                self.targets[t], pat)
+                rep = dict(rep, step=dict(rep.get("step") or {}, pattern_start=choice))
+            (mesh, rep2), caught = _record_warnings(align_frame, mesh, rep, self.targets[t],
+                                                    self.keyframes[f.keyframe], self.options,
+                                                    pat, start)
+            self._finish(t, mesh, dict(rep2, warnings=list(rep.get("warnings") or []) + caught))
+        for t in self._away(t for t in self.todo if t not in self.result):
+            f = self.frames[t]
+            mesh, rep = _wrap_task(self.result[f.source][0], self.targets[t],
+                                   self.keyframes[f.keyframe], f.regime, self.options,
+                                   self._pattern(t))
+            self._finish(t, mesh, rep)
+
+
+def wrap_frames(frames: list[FrameWrap], targets: dict[int, Mesh], keyframes: dict[int, Mesh],
+                options: WrapOptions, *, times: list[int] | None = None,
+                volumes: VolumeSource | None = None, done: dict | None = None,
+                executor=None, on_wrapped: Callable[[int, Mesh, dict], None] | None = None
+                ) -> dict[int, tuple[Mesh, dict]]:
+    """Wrap every frame of a plan: keyframes, the independent frames (on ``executor``), then,
+    in turn, the warm-started Moebius alignments and the chained frames (:class:`FrameRun`).
+
+    Parameters
+    ----------
+    frames : list of FrameWrap
+        From :func:`plan_frames`.
+    targets : dict
+        Time index -> the frame's surface.
+    keyframes : dict
+        Keyframe time index -> keyframe mesh (UV map).
+    options : WrapOptions
+    times : list of int, optional
+        Every time index in order (default: the frames').
+    volumes : VolumeSource, optional
+        The frames' images: the pattern alignment runs only with them.
+    done : dict, optional
+        Time index -> (mesh, report) already wrapped (a resumed run): not redone.
+    executor : tissuecarto.parallel.Executor, optional
+        Runs the independent frames (default: serially, here).
+    on_wrapped : callable, optional
+        ``on_wrapped(t, mesh, report)`` as each frame is finished (to save it).
+
+    Returns
+    -------
+    dict
+        Time index -> (mesh, report) for every frame, ``done`` ones included.
+    """
+    run = FrameRun(frames, targets, keyframes, options, times=times, volumes=volumes,
+                   done=done, on_wrapped=on_wrapped)
+    run.independent(executor)
+    run.in_turn()
+    return run.result
