@@ -34,6 +34,12 @@ def register(subparsers) -> None:
     c.add_argument("toml")
     c.set_defaults(func=_check)
 
+    o = sub.add_parser("options", help="list every wrapping option, its default and meaning",
+                       description="Every option of the [wrapping] table and of each "
+                                   "[wrapping.options.<regime>] table of the movie TOML, with "
+                                   "its default and meaning (tissuecarto.options).")
+    o.set_defaults(func=_options)
+
     s = sub.add_parser("synthetic", help="write a synthetic movie with ground truth + TOML")
     s.add_argument("folder", help="where to write meshes/, volumes/, a keyframe and movie.toml")
     s.add_argument("--shape", default="ellipsoid",
@@ -94,6 +100,34 @@ def _check(args: argparse.Namespace) -> int:
     regimes = sorted({f.regime for f in pre.frames})
     print(f"{args.toml}: OK — {len(pre.frames)} frames (t={cfg.times[0]}..{cfg.times[-1]}), "
           f"keyframes {[k.t for k in cfg.keyframes]}, regimes {regimes}, output {cfg.output}")
+    return 0
+
+
+def _toml_value(v) -> str:
+    import math
+
+    if v is None:
+        return '"none"'
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float) and math.isinf(v):
+        return "inf"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def _options(args: argparse.Namespace) -> int:
+    from ..options import describe_options
+
+    table = None
+    for where, name, default, meaning in describe_options():
+        if where != table:
+            print(("" if table is None else "\n") + f"[{where}]")
+            table = where
+        print(f"{name} = {_toml_value(default)}".ljust(34) + f"# {meaning}")
     return 0
 
 

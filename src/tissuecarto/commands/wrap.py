@@ -6,6 +6,7 @@ import argparse
 
 
 def register(subparsers) -> None:
+    from ..options import REGISTER_KINDS
     from ..propagation import METHODS
 
     p = subparsers.add_parser(
@@ -21,8 +22,25 @@ def register(subparsers) -> None:
     p.add_argument("keyframe", metavar="KEYFRAME",
                    help="mesh carrying the UV map (OBJ with vt), lying on one frame's surface")
     p.add_argument("meshes", metavar="MESHES", nargs="+", help="one mesh per frame, in order")
-    p.add_argument("--method", choices=sorted(METHODS), default="shrinkwrap",
-                   help="propagation method (default shrinkwrap)")
+    p.add_argument("--method", choices=sorted(set(METHODS) | {"auto"}), default="shrinkwrap",
+                   help="the regime, run as `movie run` runs it (default shrinkwrap)")
+    p.add_argument("--images", metavar="IMAGE", nargs="+", default=None,
+                   help="one volume per frame (in the order of MESHES): the wraps are then "
+                        "aligned to the image pattern, as in `movie run`")
+    p.add_argument("--voxel-size", type=float, nargs=3, metavar=("Z", "Y", "X"), default=None,
+                   help="µm per voxel of the images (default: from the files)")
+    p.add_argument("--axes", default=None, help="axis order of images without metadata")
+    p.add_argument("--channels", type=int, nargs="+", default=(), metavar="C",
+                   help="the image channels the pattern alignment uses (default: all)")
+    p.add_argument("--register", choices=REGISTER_KINDS, default=None,
+                   help="registration around shrink-wrapping and Moebius maps (default "
+                        "affine, as in the movie TOML)")
+    p.add_argument("--fidelity-threshold", type=float, default=None, metavar="UM",
+                   help="µm: `auto` keeps the first regime within this (default 1.0)")
+    p.add_argument("--option", "-o", action="append", default=[], metavar="NAME=VALUE",
+                   help="an option of the regime (TOML syntax for the value, e.g. -o "
+                        "relax='\"arap\"' or -o pattern_smoothness=12); `tissuecarto movie "
+                        "options` lists them")
     p.add_argument("--direction", choices=("forward", "backward", "both"), default="backward",
                    help="walk to later frames, earlier frames, or both (default backward)")
     p.add_argument("--key-index", type=int, default=None, metavar="I",
@@ -48,6 +66,38 @@ def _fmt_row(i: int, name: str, rep: dict, flips: int) -> str:
             f"{rep.get('seconds', 0.0):7.2f}")
 
 
+def _options(args: argparse.Namespace):
+    """The engine's WrapOptions from --register, --fidelity-threshold and -o NAME=VALUE (None
+    for a step added by register_method)."""
+    import sys
+
+    from ..errors import ConfigError
+    from ..options import REGIME_OPTIONS, WrapOptions, options_from_table
+
+    if args.method not in REGIME_OPTIONS and args.method != "auto":
+        return None
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+    table = {}
+    for item in args.option:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--option {item!r}: expected NAME=VALUE")
+        try:
+            table[name.strip()] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            table[name.strip()] = value  # a bare word: a string
+    regime = "shrinkwrap" if args.method == "auto" else args.method
+    kw = {}
+    if args.register is not None:
+        kw["register"] = args.register
+    if args.fidelity_threshold is not None:
+        kw["fidelity_threshold"] = args.fidelity_threshold
+    return WrapOptions(**kw, **{regime: options_from_table(REGIME_OPTIONS[regime], table)})
+
+
 def _run(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
@@ -70,10 +120,17 @@ def _run(args: argparse.Namespace) -> int:
     n = len(meshes)
     if args.key_index is not None and not 0 <= args.key_index < n:
         raise ConfigError(f"--key-index must be in 0..{n - 1}, got {args.key_index}")
+    if args.images is not None and len(args.images) != n:
+        raise ConfigError(f"--images: expected {n} (one per mesh), got {len(args.images)}")
+    options = _options(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    kw = {} if options is None else {"options": options}
+    if args.images is not None:
+        kw.update(images=args.images, voxel_size=args.voxel_size, axes=args.axes,
+                  channels=tuple(args.channels))
     res = propagate(key, meshes, method=args.method, direction=args.direction,
-                    key_index=args.key_index, progress=not args.quiet)
+                    key_index=args.key_index, progress=not args.quiet, **kw)
     names = [Path(p).stem for p in args.meshes]
     if not args.quiet:
         print(f"{'frame':>5s}  {'mesh':18s} {'t2w max':>8s} {'t2w p95':>8s} {'t2w mean':>8s} "

@@ -322,21 +322,24 @@ def run_register(source: Mesh, target: Mesh, scale: bool = True) -> tuple[Mesh, 
 
 
 def run_wrap(keyframe: Mesh, targets: Sequence[Mesh], method: str, direction: str,
-             key_index: int | None = None):
-    """Wrap ``keyframe`` onto ``targets`` with :func:`tissuecarto.propagation.propagate`.
+             key_index: int | None = None, images: Sequence | None = None):
+    """Wrap ``keyframe`` onto ``targets`` with :func:`tissuecarto.propagation.propagate`, the
+    regime engine that ``movie run`` runs too.
 
     With a single target, the keyframe's own surface is frame 0 and the target frame 1, so the
-    result is the keyframe wrapped onto the target.
+    result is the keyframe wrapped onto the target. ``images``: one
+    :class:`tissuecarto.io.volumes.Volume` per target, for the pattern alignment.
     """
     from ..propagation import propagate
 
     targets = list(targets)
     if len(targets) == 1:
         res = propagate(keyframe, [keyframe, targets[0]], method=method, direction="forward",
-                        key_index=0, progress=False)
+                        key_index=0, progress=False,
+                        images=None if images is None else [images[0], images[0]])
         return [res.meshes[1]], [res.reports[1]]
     res = propagate(keyframe, targets, method=method, direction=direction,
-                    key_index=key_index, progress=False)
+                    key_index=key_index, progress=False, images=images)
     return list(res.meshes), list(res.reports)
 
 
@@ -372,23 +375,26 @@ class StepWidget(Container, _WorkerMixin):
         self._source = ComboBox(label="source surface", choices=self._surface_names)
         self._target = ComboBox(label="target surface", choices=self._surface_names)
         self._image = ComboBox(label="image", choices=self._image_names)
-        methods = sorted(METHODS)
+        methods = sorted(set(METHODS) | {"auto"})
         self._method = ComboBox(label="method", choices=methods,
                                 value="shrinkwrap" if "shrinkwrap" in methods else methods[0])
         self._direction = ComboBox(label="direction", choices=["forward", "backward", "both"],
                                    value="forward")
         self._scale = CheckBox(text="allow scaling", value=True)
+        self._pattern = CheckBox(text="align to the image's pattern", value=False)
         self._grid = SpinBox(label="grid", min=8, max=8192, value=256)
         self._offsets = LineEdit(label="offsets (µm)", value="0")
         self._run = PushButton(text="Run")
         self._progress = ProgressBar(label="progress", visible=False)
         self._status = Label(value="")
         super().__init__(widgets=[self._step, self._source, self._target, self._image,
-                                  self._method, self._direction, self._scale, self._grid,
+                                  self._method, self._direction, self._scale, self._pattern,
+                                  self._grid,
                                   self._offsets, self._run, self._progress, self._status])
         self._init_worker_state()
         self._run.changed.connect(lambda *_: self._safe(self.run_step))
         self._step.changed.connect(self._update_visibility)
+        self._pattern.changed.connect(self._update_visibility)
         for ev in (viewer.layers.events.inserted, viewer.layers.events.removed,
                    viewer.layers.events.moved):
             ev.connect(self._refresh_choices)
@@ -408,14 +414,15 @@ class StepWidget(Container, _WorkerMixin):
     def _update_visibility(self, *_) -> None:
         step = self._step.value
         self._target.visible = step in ("register", "wrap")
-        self._image.visible = step == "project"
+        self._image.visible = step == "project" or (step == "wrap" and self._pattern.value)
+        self._pattern.visible = step == "wrap"
         self._method.visible = self._direction.visible = step == "wrap"
         self._scale.visible = step == "register"
         self._grid.visible = self._offsets.visible = step == "project"
 
     def set(self, **values) -> None:
-        """Set controls by name: step, source, target, image, method, direction, scale, grid,
-        offsets (a sequence of µm or a string)."""
+        """Set controls by name: step, source, target, image, method, direction, scale,
+        pattern, grid, offsets (a sequence of µm or a string)."""
         self._refresh_choices()
         for k, v in values.items():
             w = getattr(self, f"_{k}", None)
@@ -488,10 +495,12 @@ class StepWidget(Container, _WorkerMixin):
         method, direction = self._method.value, self._direction.value
         frames = ((tgt_layer.metadata.get("tissuecarto") or {}).get("frames")
                   if len(targets) > 1 else None)
+        images = self._wrap_images(len(targets))
 
         def work():
             yield 0
-            meshes, reports = run_wrap(keyframe, targets, method, direction, key_index)
+            meshes, reports = run_wrap(keyframe, targets, method, direction, key_index,
+                                       images)
             yield 1
             return meshes, reports
 
@@ -506,6 +515,20 @@ class StepWidget(Container, _WorkerMixin):
                                   f"max target→wrapped {worst:.3g} µm")
 
         return self._start(work, done, total=0, label=f"wrap ({method})")  # busy bar
+
+    def _wrap_images(self, n: int) -> list | None:
+        """The chosen image layer as one Volume per target frame, for the pattern alignment
+        (None: no image layer chosen, or its frames do not match the targets')."""
+        from ..io.volumes import Volume
+
+        name = self._image.value
+        if not self._pattern.value or not name or name not in self._viewer.layers:
+            return None
+        volumes, voxel = image_volume(self._viewer.layers[name])
+        if len(volumes) != n:
+            return None
+        return [Volume(frame_volume(volumes, i)[0], tuple(float(v) for v in voxel))
+                for i in range(n)]
 
     def _run_project(self):
         mesh_layer = self._layer(self._source.value, "source surface")
