@@ -29,14 +29,10 @@ interrupted run leaves no half-written file and keeps every frame already finish
 
 The run folder
 --------------
-- ``OUT/run.json``: the resolved configuration, package version, frames, keyframes.
-- ``OUT/meshes/frame_{t:04d}.obj`` and ``.json``: each frame's wrap (keyframe connectivity and
-  UV map) and its report and hash.
-- ``OUT/projections/frame_{t:04d}.tif`` (Z=layers, C, Y, X), ``_positions.tif``,
-  ``_normals.tif`` and the ``.json`` sidecar (:func:`tissuecarto.io.outputs.write_projection`).
-- ``OUT/movie.tif`` (T, Z, C, Y, X ImageJ hyperstack), ``OUT/movie.ome.zarr`` (NGFF 0.4).
-- ``OUT/report.json``, ``OUT/report.html``, ``OUT/plots/*.png``.
-- Volumes are read from the paths in run.json (not copied).
+The output folder's layout (run.json, meshes/, projections/, movie.tif, movie.ome.zarr,
+report) belongs to :class:`tissuecarto.io.RunFolder`; every file here is written and read
+through it. The image of each frame is read from the path in run.json (volumes are not
+copied).
 """
 
 from __future__ import annotations
@@ -44,7 +40,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import sys
 import time
 import warnings
@@ -57,8 +52,8 @@ import numpy as np
 
 from .config import MovieConfig, load_config
 from .errors import ConfigError
-from .io import read_mesh, write_mesh
-from .io.atomic import atomic_path, atomic_write_text
+from .io import read_mesh
+from .io.runfolder import RunFolder
 from .mesh import Mesh
 from .regimes import FrameWrap, VolumeSource, jsonable, plan_frames
 
@@ -102,13 +97,6 @@ def _file_digest(path: Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()[:32]
-
-
-def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
 
 
 # ------------------------------------------------------------------------------------ preflight
@@ -200,93 +188,6 @@ def preflight(cfg: MovieConfig) -> Preflight:
     return Preflight(frames, keyframes, meshes)
 
 
-# ------------------------------------------------------------------------------------ run files
-class _RunFiles:
-    """The run folder's files: every read and write of the movie goes through here."""
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        self.meshes_dir, self.projections_dir = self.path / "meshes", self.path / "projections"
-        self.movie_tiff, self.movie_zarr = self.path / "movie.tif", self.path / "movie.ome.zarr"
-        self.movie_json = self.path / "movie.json"
-
-    def create(self) -> _RunFiles:
-        self.meshes_dir.mkdir(parents=True, exist_ok=True)
-        self.projections_dir.mkdir(parents=True, exist_ok=True)
-        return self
-
-    def write_run_info(self, info: dict) -> None:
-        atomic_write_text(self.path / "run.json", json.dumps(info, indent=1))
-
-    def _wrap_paths(self, t: int) -> tuple[Path, Path]:
-        return self.meshes_dir / f"frame_{t:04d}.obj", self.meshes_dir / f"frame_{t:04d}.json"
-
-    def wrap_hash(self, t: int) -> str | None:
-        obj, side = self._wrap_paths(t)
-        meta = _read_json(side)
-        return meta.get("hash") if meta is not None and obj.exists() else None
-
-    def read_wrap(self, t: int) -> tuple[Mesh, dict]:
-        obj, side = self._wrap_paths(t)
-        return read_mesh(obj), _read_json(side)["report"]
-
-    def write_wrap(self, t: int, mesh: Mesh, report: dict, hash: str) -> None:
-        obj, side = self._wrap_paths(t)
-        write_mesh(mesh.replace(name=f"frame_{t:04d}"), obj)
-        atomic_write_text(side, json.dumps({"t": t, "hash": hash, "report": report}, indent=1))
-
-    def projection_paths(self, t: int) -> dict[str, Path]:
-        d = self.projections_dir
-        return {"projection": d / f"frame_{t:04d}.tif",
-                "positions": d / f"frame_{t:04d}_positions.tif",
-                "normals": d / f"frame_{t:04d}_normals.tif", "json": d / f"frame_{t:04d}.json"}
-
-    def _projection_extra(self, t: int) -> dict | None:
-        files = self.projection_paths(t)
-        if not all(files[k].exists() for k in ("projection", "positions", "normals")):
-            return None
-        return (_read_json(files["json"]) or {}).get("extra") or {}
-
-    def projection_hash(self, t: int) -> str | None:
-        return (self._projection_extra(t) or {}).get("tissuecarto_hash")
-
-    def projection_seconds(self, t: int) -> float | None:
-        return (self._projection_extra(t) or {}).get("seconds")
-
-    def write_projection(self, t: int, proj, extra: dict) -> None:
-        """Via :func:`tissuecarto.io.outputs.write_projection`, renamed to the run folder's
-        names; the sidecar JSON is moved into place last: it marks the frame as done."""
-        from .io.outputs import write_projection
-
-        want = self.projection_paths(t)
-        got = write_projection(proj, want["projection"].with_suffix(""), extra=extra)
-        for key in ("projection", "positions", "normals"):
-            if Path(got[key]) != want[key]:
-                os.replace(got[key], want[key])
-        meta = _read_json(Path(got["json"])) or {}
-        if "files" in meta:
-            meta["files"] = {k: want[k].name for k in ("projection", "positions", "normals")}
-        atomic_write_text(want["json"], json.dumps(meta, indent=2) + "\n")
-        if Path(got["json"]) != want["json"]:
-            Path(got["json"]).unlink(missing_ok=True)
-
-    def read_projection(self, t: int) -> np.ndarray:
-        return _read_projection_stack(self.projection_paths(t)["projection"])
-
-    def movie_hash(self) -> str | None:
-        meta = _read_json(self.movie_json)
-        if meta is None or not self.movie_tiff.exists() or not self.movie_zarr.exists():
-            return None
-        return meta.get("hash")
-
-    def write_movie(self, stack: np.ndarray, *, offsets, pixel_size_um=None,
-                    frame_interval=None, dtype: str = "float32", hash: str) -> None:
-        write_movie_tiff(stack, self.movie_tiff, offsets)
-        write_ome_zarr(stack, self.movie_zarr, offsets)
-        atomic_write_text(self.movie_json, json.dumps({"hash": hash,
-                                                       "shape": list(stack.shape)}))
-
-
 # ------------------------------------------------------------------------------------ state
 @dataclass
 class MovieState:
@@ -295,7 +196,7 @@ class MovieState:
     :func:`align`, :func:`project`, :func:`assemble`, :func:`report`)."""
 
     cfg: MovieConfig
-    files: _RunFiles
+    files: RunFolder
     pre: Preflight
     wrap_hash: dict[int, str]
     volumes: VolumeSource
@@ -368,7 +269,7 @@ def plan(cfg: MovieConfig, *, force: bool = False, progress: bool = False) -> Mo
     """Stage 1: check the inputs (:func:`preflight`), plan every frame, hash what each frame's
     wrap depends on, create the run folder and write run.json."""
     pre = preflight(cfg)
-    files = _RunFiles(cfg.output).create()
+    files = RunFolder(cfg.output).create()
     files.write_run_info(_run_info(cfg, pre))
     frames = {f.t: f for f in pre.frames}
     volumes = VolumeSource({t: str(f.image_path) for t, f in frames.items()}, axes=cfg.axes,
@@ -459,18 +360,13 @@ def project(state: MovieState) -> MovieState:
     for i, (proj, secs, caught) in state.executor.run(project_frame_task, tasks):
         t = todo[i]
         files.write_projection(t, proj, {"tissuecarto_hash": state.proj_hash[t], "t": t,
-                                         "seconds": secs, "warnings": caught})
+                                         "seconds": secs, "warnings": caught},
+                               dtype=cfg.dtype)
         state.proj_seconds[t] = secs
         state.done["project"].append(t)
         bar.update(1)
     bar.close()
     return state
-
-
-def _pixel_size_um(state: MovieState) -> float | None:
-    """µm per UV pixel, where the UV map has one: it has none (the UV square has no size in
-    µm), so movie.tif is calibrated in its layer spacing and frame interval only."""
-    return None
 
 
 def assemble(state: MovieState, say: Callable[[str], None] = lambda s: None) -> MovieState:
@@ -481,7 +377,7 @@ def assemble(state: MovieState, say: Callable[[str], None] = lambda s: None) -> 
     if state.force or state.files.movie_hash() != movie_hash:
         say("writing movie.tif and movie.ome.zarr")
         stack = np.stack([state.files.read_projection(t) for t in cfg.times])  # T, Z, C, Y, X
-        state.files.write_movie(stack, offsets=cfg.offsets, pixel_size_um=_pixel_size_um(state),
+        state.files.write_movie(stack, offsets=cfg.offsets, pixel_size_um=state.files.projection_pixel_size(cfg.times),
                                 frame_interval=cfg.interval, dtype=cfg.dtype, hash=movie_hash)
     return state
 
@@ -625,66 +521,3 @@ def project_frame_task(*args) -> tuple[Any, float, list[dict]]:
         proj, secs = project_frame(*args)
     return proj, secs, [{"category": w.category.__name__, "message": str(w.message)}
                         for w in caught]
-
-
-def _read_projection_stack(path: Path) -> np.ndarray:
-    """(Z, C, Y, X) float32 from a frame's ImageJ hyperstack."""
-    import tifffile
-
-    arr = tifffile.imread(path)
-    with tifffile.TiffFile(path) as tf:
-        axes = tf.series[0].axes.upper()
-    want = "ZCYX"
-    for a in want:
-        if a not in axes:
-            arr = arr[None]
-            axes = a + axes
-    return np.ascontiguousarray(np.transpose(arr, [axes.index(a) for a in want]),
-                                dtype=np.float32)
-
-
-def write_movie_tiff(stack: np.ndarray, path: Path, offsets=None) -> Path:
-    """Write a (T, Z, C, Y, X) float32 stack as an ImageJ hyperstack (opens as a movie)."""
-    import tifffile
-
-    md = {"axes": "TZCYX", "unit": "pixel"}
-    if offsets is not None and len(offsets) > 1:
-        md["spacing"] = float(np.diff(offsets).mean())
-    with atomic_path(path) as tmp:
-        tifffile.imwrite(tmp, np.ascontiguousarray(stack, dtype=np.float32), imagej=True,
-                         metadata=md)
-    return Path(path)
-
-
-def write_ome_zarr(stack: np.ndarray, path: Path, offsets=None) -> Path:
-    """Write a (T, Z, C, Y, X) stack as OME-Zarr (NGFF 0.4, stored t, c, z, y, x), atomically:
-    the folder is written beside the target and renamed over it."""
-    import zarr
-
-    path = Path(path)
-    tmp = path.parent / f".{path.name}.part{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    data = np.ascontiguousarray(np.transpose(stack, (0, 2, 1, 3, 4)), dtype=np.float32)
-    zs = float(np.diff(offsets).mean()) if offsets is not None and len(offsets) > 1 else 1.0
-    root = zarr.open_group(str(tmp), mode="w", zarr_format=2)
-    z, y, x = data.shape[2:]
-    arr = root.create_array("0", shape=data.shape, dtype="float32",
-                            chunks=(1, 1, z, min(y, 512), min(x, 512)))
-    arr[...] = data
-    root.attrs["multiscales"] = [{
-        "version": "0.4", "name": path.stem,
-        "axes": [{"name": "t", "type": "time"}, {"name": "c", "type": "channel"},
-                 {"name": "z", "type": "space", "unit": "micrometer"},
-                 {"name": "y", "type": "space"}, {"name": "x", "type": "space"}],
-        "datasets": [{"path": "0", "coordinateTransformations": [
-            {"type": "scale", "scale": [1.0, 1.0, zs, 1.0, 1.0]}]}],
-    }]
-    old = None
-    if path.exists():
-        old = path.parent / f".{path.name}.old{os.getpid()}"
-        os.replace(path, old)
-    os.replace(tmp, path)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-    return path
