@@ -38,6 +38,7 @@ from .options import AUTO_ORDER, REGISTER_KINDS, PatternOptions, RelaxOptions, W
 
 __all__ = [
     "AUTO_ORDER",
+    "FitWarning",
     "FrameRun",
     "FrameWrap",
     "StepSkippedWarning",
@@ -69,6 +70,11 @@ SCORE_KEEP = 0.7  # the fraction of closest distances that scores a trimmed regi
 
 class StepSkippedWarning(UserWarning):
     """A step of a regime could not run on a frame (the reason is in the frame report)."""
+
+
+class FitWarning(UserWarning):
+    """A frame's wrap does not fit its surface within ``fidelity_threshold`` (the report's
+    ``fits`` is False): e.g. the ``fixed`` regime on a moving surface."""
 
 
 def _skip(extra: dict, step: str, reason: str, warn: bool = True) -> dict:
@@ -227,7 +233,7 @@ def register_then_wrap(start: Mesh, target: Mesh, keyframe: Mesh, options: WrapO
     extra = dict(extra, registration={"kind": options.register,
                                       "transform": np.asarray(T).tolist(),
                                       "residual_mean": info.get("residual_mean")})
-    return wrapped, _ran(extra, "register")
+    return wrapped, dict(extra, steps=["register"] + list(extra.get("steps") or []))
 
 
 # ------------------------------------------------------------------------------ steps
@@ -500,7 +506,17 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
     wrapped, report = frame_report(wrapped, extra, r, target, keyframe, fid, t0)
     if regime == "auto":
         report["tried"] = tried
-    return wrapped, report
+    return wrapped, _check_fit(report, options)
+
+
+def _check_fit(report: dict, options: WrapOptions) -> dict:
+    """``fits``: the wrap within ``fidelity_threshold`` of its surface (else a FitWarning)."""
+    report["fits"] = bool(report["score"] <= options.fidelity_threshold)
+    if not report["fits"]:
+        warnings.warn(f"the {report['regime']} wrap does not fit the frame's surface: p95 "
+                      f"distance {report['score']:.3g} µm > fidelity_threshold "
+                      f"{options.fidelity_threshold:g} µm", FitWarning, stacklevel=3)
+    return report
 
 
 def align_frame(wrapped: Mesh, report: dict, target: Mesh, keyframe: Mesh,
@@ -515,7 +531,8 @@ def align_frame(wrapped: Mesh, report: dict, target: Mesh, keyframe: Mesh,
                  skipped=report.get("skipped") or {})
     wrapped, extra = align_pattern(wrapped, extra, target, options.pattern_options("moebius"),
                                    pattern, start)
-    return frame_report(wrapped, extra, report["regime"], target, keyframe, None, t0)
+    wrapped, rep = frame_report(wrapped, extra, report["regime"], target, keyframe, None, t0)
+    return wrapped, _check_fit(rep, options)
 
 
 # ------------------------------------------------------------------------------ the frames
@@ -648,21 +665,55 @@ class FrameRun:
                  times: list[int] | None = None, volumes: VolumeSource | None = None,
                  done: dict | None = None,
                  on_wrapped: Callable[[int, Mesh, dict], None] | None = None):
+        from .hygiene import drop_unused_vertices, surface_for_fitting
+
         self.frames = {f.t: f for f in frames}
         self.times = list(times or sorted(self.frames))
         self.pos = {t: i for i, t in enumerate(self.times)}
-        self.targets, self.keyframes, self.options = targets, keyframes, options
-        self.volumes, self.on_wrapped = volumes, on_wrapped
+        # targets: whatever the file (winding, duplicates, unused vertices); keyframes: on
+        # their used vertices (solvers ignore the others; results get them back)
+        self.targets = {t: surface_for_fitting(m) for t, m in targets.items()}
+        self.originals = dict(keyframes)
+        compact = {k: drop_unused_vertices(m) for k, m in keyframes.items()}
+        self.keyframes = {k: c for k, (c, _) in compact.items()}
+        self.kept = {k: kept for k, (_, kept) in compact.items()}
+        self.options, self.volumes, self.on_wrapped = options, volumes, on_wrapped
         self.result: dict[int, tuple[Mesh, dict]] = dict(done or {})
+        self._mesh = {t: self._compact(t, m) for t, (m, _) in self.result.items()}
         self.warm = warm_starts(self.frames, self.times, options, volumes is not None)
         self.todo = [t for t in self.times if t in self.frames and t not in self.result]
         self.unaligned: dict[int, tuple[Mesh, dict]] = {}
         self.need: set[int] = set()
 
+    def _compact(self, t: int, mesh: Mesh) -> Mesh:
+        """A wrap in the keyframe's indexing, on the keyframe's used vertices."""
+        k = self.frames[t].keyframe
+        kept, original = self.kept[k], self.originals[k]
+        if len(kept) == original.n_vertices or mesh.n_vertices != original.n_vertices:
+            return mesh
+        return mesh.replace(vertices=mesh.vertices[kept], faces=self.keyframes[k].faces)
+
+    def _restore(self, t: int, mesh: Mesh) -> Mesh:
+        """A wrap back in its keyframe's vertex and UV indexing (unused vertices where the
+        keyframe has them)."""
+        from .hygiene import restore_vertices
+
+        k = self.frames[t].keyframe
+        kept, original = self.kept[k], self.originals[k]
+        if len(kept) == original.n_vertices or mesh.n_vertices != len(kept):
+            return mesh
+        return restore_vertices(mesh, original, kept)
+
     def _finish(self, t: int, mesh: Mesh, rep: dict) -> None:
-        self.result[t] = (mesh, rep)
+        self._mesh[t] = mesh
+        k = self.frames[t].keyframe
+        out = self.originals[k] if t == k else self._restore(t, mesh)
+        unused = self.originals[k].n_vertices - len(self.kept[k])
+        if unused:
+            rep = dict(rep, unused_keyframe_vertices=int(unused))
+        self.result[t] = (out, rep)
         if self.on_wrapped is not None:
-            self.on_wrapped(t, mesh, rep)
+            self.on_wrapped(t, out, rep)
 
     def _reference(self, t: int) -> int | None:
         choice = pattern_frame(self.frames[t], self.options, self.volumes is not None)
@@ -670,7 +721,7 @@ class FrameRun:
 
     def _pattern(self, t: int) -> Pattern | None:
         ref = self._reference(t)
-        return None if ref is None else (self.volumes(t), self.result[ref][0], self.volumes(ref))
+        return None if ref is None else (self.volumes(t), self._mesh[ref], self.volumes(ref))
 
     def _away(self, ts) -> list[int]:
         """``ts`` in order of distance from their keyframes."""
@@ -715,7 +766,7 @@ class FrameRun:
             n, pat = self.warm[t], self._pattern(t)
             start = None
             if n in self.unaligned and n in self.result:
-                start, choice = alignment_start(mesh, self.result[n][0], self.unaligned[n][0],
+                start, choice = alignment_start(mesh, self._mesh[n], self.unaligned[n][0],
                                                 self.targets[t], pat)
                 rep = dict(rep, step=dict(rep.get("step") or {}, pattern_start=choice))
             (mesh, rep2), caught = _record_warnings(align_frame, mesh, rep, self.targets[t],
@@ -724,7 +775,7 @@ class FrameRun:
             self._finish(t, mesh, dict(rep2, warnings=list(rep.get("warnings") or []) + caught))
         for t in self._away(t for t in self.todo if t not in self.result):
             f = self.frames[t]
-            mesh, rep = _wrap_task(self.result[f.source][0], self.targets[t],
+            mesh, rep = _wrap_task(self._mesh[f.source], self.targets[t],
                                    self.keyframes[f.keyframe], f.regime, self.options,
                                    self._pattern(t))
             self._finish(t, mesh, rep)
