@@ -119,9 +119,30 @@ class FramePlan:
 
 @dataclass
 class Preflight:
+    """What :func:`preflight` read and found: the frames' plan, keyframes and meshes, and
+    the defects of each input mesh (``"frame t=3"`` / ``"keyframe t=0"`` -> plain-language
+    lines of :meth:`tissuecarto.hygiene.MeshDefects.problems`; clean meshes left out)."""
+
     frames: list[FramePlan]
     keyframes: dict[int, Mesh]
     meshes: dict[int, Mesh]
+    defects: dict[str, list[str]] = field(default_factory=dict)
+
+
+def mesh_defects(meshes: dict[int, Mesh], keyframes: dict[int, Mesh],
+                 sources: dict[int, tuple[int, int | None]]) -> dict[str, list[str]]:
+    """Each input mesh's defects (:func:`tissuecarto.hygiene.diagnose_mesh`; a frame's
+    winding against its keyframe's)."""
+    from .hygiene import diagnose_mesh
+
+    out = {}
+    for k, m in keyframes.items():
+        if p := diagnose_mesh(m).problems():
+            out[f"keyframe t={k}"] = p
+    for t, m in meshes.items():
+        if p := diagnose_mesh(m, reference=keyframes[sources[t][0]]).problems():
+            out[f"frame t={t}"] = p
+    return out
 
 
 def _read_inputs(cfg: MovieConfig) -> tuple[dict[int, Mesh], dict[int, Mesh]]:
@@ -165,7 +186,9 @@ def preflight(cfg: MovieConfig) -> Preflight:
 
     Reads every mesh and keyframe, opens every volume lazily (shape, voxel size, channels), and
     checks that keyframes carry a UV map, that each mesh overlaps its volume (its bounding box
-    in µm against the volume's extent) and that the requested channels exist.
+    in µm against the volume's extent) and that the requested channels exist. Lists the
+    defects of every mesh (unused or duplicate vertices, winding opposite to the keyframe's,
+    ...: :func:`mesh_defects`); the engine handles them.
     """
     from .io.volumes import read_volume
 
@@ -185,7 +208,7 @@ def preflight(cfg: MovieConfig) -> Preflight:
         k, src = sources[t]
         frames.append(FramePlan(t, mp, ip, k, src, regimes[t], tuple(vol.voxel_size),
                                 vol.n_channels))
-    return Preflight(frames, keyframes, meshes)
+    return Preflight(frames, keyframes, meshes, mesh_defects(meshes, keyframes, sources))
 
 
 # ------------------------------------------------------------------------------------ state
@@ -411,7 +434,8 @@ def report(state: MovieState, *, write: bool = True) -> MovieRun:
     if write:
         from .report import write_report
 
-        write_report(res, state.cfg, extra={"warnings": res.warnings})
+        write_report(res, state.cfg, extra={"warnings": res.warnings,
+                                            "input_defects": state.pre.defects})
     return res
 
 

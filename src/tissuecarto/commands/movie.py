@@ -81,6 +81,8 @@ def _run(args: argparse.Namespace) -> int:
               f"{_f(s['fidelity_p95_um']['wrapped_to_target'])} / "
               f"{_f(s['fidelity_p95_um']['target_to_wrapped'])} µm (wrapped->target / "
               f"target->wrapped); flipped UV triangles {s['flipped_uv_total']}")
+        for cat, w in res.warnings.items():
+            print(f"warning {cat} x{w['count']} (first, t={w['first_t']}): {w['first']}")
         out = res.output
         print(f"outputs in {out}: movie.tif, movie.ome.zarr, projections/, meshes/"
               + (", report.html" if not args.no_report else ""))
@@ -100,6 +102,12 @@ def _check(args: argparse.Namespace) -> int:
     regimes = sorted({f.regime for f in pre.frames})
     print(f"{args.toml}: OK — {len(pre.frames)} frames (t={cfg.times[0]}..{cfg.times[-1]}), "
           f"keyframes {[k.t for k in cfg.keyframes]}, regimes {regimes}, output {cfg.output}")
+    for what, problems in pre.defects.items():
+        for line in problems:
+            print(f"  {what}: {line}")
+    if not pre.defects:
+        print("  every mesh is clean (no unused or duplicate vertices, zero-area faces, extra "
+              "components, non-manifold edges or opposite windings)")
     return 0
 
 
