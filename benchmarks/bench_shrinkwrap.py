@@ -37,6 +37,7 @@ import numpy as np
 
 from tissuecarto import read_mesh, write_mesh
 from tissuecarto.metrics import fidelity, triangle_min_angles
+from tissuecarto.options import ShrinkwrapOptions, WrapOptions
 from tissuecarto.propagation import propagate
 from tissuecarto.uv import cylindrical_uv
 from tissuecarto.wrapping import flipped_faces
@@ -47,6 +48,11 @@ DEFAULT_DATA = HERE.parents[0].parent / "shared" / "data" / "midgut"
 REFERENCE_QUOTED = [2.3, 1.1, 1.0, 1.4, 1.3, 1.6, 1.8, 1.4, 1.9, 1.3, 2.4, 2.2, 2.8, 2.3, 7.5,
                     3.3, 8.0, 6.8, 8.7]
 
+
+# the bare shrink-wrap step, as issue 4 measured it: refinement and vertex insertion on, no
+# registration, relaxation or pattern alignment around it (the movie's regime has those)
+BARE = WrapOptions(register="none", shrinkwrap=ShrinkwrapOptions(
+    relax="none", pattern="none", max_edge=None, cover_threshold=0.3))
 
 def table(title: str, meshes, targets, keyframe, frames) -> dict:
     print(f"\n{title}")
@@ -83,7 +89,7 @@ def run_ours(meshes, direction: str, repeats: int):
     for _ in range(repeats):
         t0 = time.perf_counter()
         res = propagate(keyframe, meshes, method="shrinkwrap", direction=direction,
-                        key_index=key_index, progress=False, measure=False)
+                        key_index=key_index, progress=False, measure=False, options=BARE)
         wall = time.perf_counter() - t0
         steps = sum(r["seconds"] for r in res.reports)
         times.append((steps, wall))

@@ -201,13 +201,18 @@ def test_shrinkwrap_step_with_rigid_registration_first():
 
 def test_propagate_dispatches_shrinkwrap_both_directions():
     from tissuecarto.datasets import midgut_mesh
+    from tissuecarto.options import ShrinkwrapOptions, WrapOptions
     from tissuecarto.propagation import propagate
     from tissuecarto.uv import cylindrical_uv
 
     frames = [midgut_mesh(i) for i in (1, 2, 3)]
     key = cylindrical_uv(frames[1])
+    # the bare step (refinement and vertex insertion on; no registration, relaxation or
+    # pattern alignment around it)
+    bare = WrapOptions(register="none", shrinkwrap=ShrinkwrapOptions(
+        relax="none", pattern="none", max_edge=None, cover_threshold=0.3))
     res = propagate(key, frames, method="shrinkwrap", direction="both", key_index=1,
-                    progress=False)
+                    progress=False, options=bare)
     for i, (m, rep) in enumerate(zip(res.meshes, res.reports)):
         assert rep["fidelity"]["wrapped_to_target"]["max"] < 1e-6
         assert rep["fidelity"]["target_to_wrapped"]["max"] <= 1.0
@@ -233,7 +238,8 @@ def test_wrap_command_writes_wrapped_meshes_with_the_uv_map(tmp_path, capsys):
     out = tmp_path / "out"
     code = main(["wrap", str(tmp_path / "key.obj"), *paths, "--method", "shrinkwrap",
                  "--direction", "backward", "--out", str(out), "--json",
-                 str(tmp_path / "r.json")])
+                 str(tmp_path / "r.json"), "--register", "none", "-o", "relax=none",
+                 "-o", "pattern=none", "-o", "max_edge=none", "-o", "cover_threshold=0.3"])
     assert code == 0
     table = capsys.readouterr().out
     assert "t2w max" in table and "frame_1" in table

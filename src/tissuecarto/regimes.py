@@ -439,7 +439,8 @@ def frame_report(wrapped: Mesh, extra: dict, regime: str, target: Mesh, keyframe
     extra = dict(extra)
     steps, skipped = extra.pop("steps", []), extra.pop("skipped", {})
     report = {"regime": regime, "fidelity": fid, "score": fidelity_score(fid),
-              "flipped_uv": int(np.count_nonzero(flipped_uv_triangles(wrapped))),
+              "flipped_uv": (None if wrapped.uv is None
+                             else int(np.count_nonzero(flipped_uv_triangles(wrapped)))),
               "distortion": distortion, "n_vertices": int(wrapped.n_vertices),
               "seconds": 0.0 if t0 is None else time.perf_counter() - t0,
               "steps": list(steps), "skipped": dict(skipped), "step": jsonable(extra)}
@@ -630,6 +631,32 @@ def _record_warnings(fn: Callable, *args) -> tuple[Any, list[dict]]:
     return out, [{"category": w.category.__name__, "message": str(w.message)} for w in caught]
 
 
+def fitting_keyframe(keyframe: Mesh) -> tuple[Mesh, np.ndarray]:
+    """The keyframe as the solvers use it: on its used vertices
+    (:func:`tissuecarto.hygiene.drop_unused_vertices`; ``kept``: their indices in the file),
+    its faces oriented consistently and, closed, outward, like the targets
+    (:func:`fitting_target`). The mesh itself when nothing needs changing."""
+    from .hygiene import drop_unused_vertices, orient_faces
+
+    compact, kept = drop_unused_vertices(keyframe)
+    oriented, _ = orient_faces(compact, outward=True)
+    return oriented, kept
+
+
+def fitting_target(target: Mesh, keyframe: Mesh) -> Mesh:
+    """A frame's surface as the solvers use it (:func:`tissuecarto.hygiene.surface_for_fitting`:
+    unused and duplicate vertices, zero-area faces, winding); an open surface wound opposite
+    to the keyframe is turned to match it."""
+    from .hygiene import diagnose_mesh, surface_for_fitting
+
+    out = surface_for_fitting(target)
+    d = diagnose_mesh(out, reference=keyframe)
+    if d.signed_volume is None and d.opposite_winding:
+        out = out.replace(faces=out.faces[:, ::-1].copy(),
+                          uv_faces=None if out.uv_faces is None else out.uv_faces[:, ::-1].copy())
+    return out
+
+
 def _wrap_task(source: Mesh, target: Mesh, keyframe: Mesh, regime: str, options: WrapOptions,
                pattern: tuple | None) -> tuple[Mesh, dict]:
     """One frame's wrap in a worker. ``pattern``: (VolumeSource, t, reference t) for an
@@ -665,18 +692,17 @@ class FrameRun:
                  times: list[int] | None = None, volumes: VolumeSource | None = None,
                  done: dict | None = None,
                  on_wrapped: Callable[[int, Mesh, dict], None] | None = None):
-        from .hygiene import drop_unused_vertices, surface_for_fitting
-
         self.frames = {f.t: f for f in frames}
         self.times = list(times or sorted(self.frames))
         self.pos = {t: i for i, t in enumerate(self.times)}
-        # targets: whatever the file (winding, duplicates, unused vertices); keyframes: on
-        # their used vertices (solvers ignore the others; results get them back)
-        self.targets = {t: surface_for_fitting(m) for t, m in targets.items()}
         self.originals = dict(keyframes)
-        compact = {k: drop_unused_vertices(m) for k, m in keyframes.items()}
-        self.keyframes = {k: c for k, (c, _) in compact.items()}
-        self.kept = {k: kept for k, (_, kept) in compact.items()}
+        # keyframes on their used vertices (solvers ignore the others; results get them
+        # back), wound like the targets; targets usable whatever the file
+        prepared = {k: fitting_keyframe(m) for k, m in keyframes.items()}
+        self.keyframes = {k: c for k, (c, _) in prepared.items()}
+        self.kept = {k: kept for k, (_, kept) in prepared.items()}
+        self.targets = {t: fitting_target(m, self.keyframes[self.frames[t].keyframe])
+                        if t in self.frames else m for t, m in targets.items()}
         self.options, self.volumes, self.on_wrapped = options, volumes, on_wrapped
         self.result: dict[int, tuple[Mesh, dict]] = dict(done or {})
         self._mesh = {t: self._compact(t, m) for t, (m, _) in self.result.items()}
@@ -688,21 +714,27 @@ class FrameRun:
     def _compact(self, t: int, mesh: Mesh) -> Mesh:
         """A wrap in the keyframe's indexing, on the keyframe's used vertices."""
         k = self.frames[t].keyframe
-        kept, original = self.kept[k], self.originals[k]
-        if len(kept) == original.n_vertices or mesh.n_vertices != original.n_vertices:
+        kept, original, internal = self.kept[k], self.originals[k], self.keyframes[k]
+        if internal is original or not _same_faces(mesh, original):
             return mesh
-        return mesh.replace(vertices=mesh.vertices[kept], faces=self.keyframes[k].faces)
+        return internal.with_vertices(mesh.vertices[kept])
 
     def _restore(self, t: int, mesh: Mesh) -> Mesh:
-        """A wrap back in its keyframe's vertex and UV indexing (unused vertices where the
-        keyframe has them)."""
+        """A wrap back in its keyframe's vertex, face and UV indexing (unused vertices where
+        the keyframe has them, its winding)."""
         from .hygiene import restore_vertices
 
         k = self.frames[t].keyframe
-        kept, original = self.kept[k], self.originals[k]
-        if len(kept) == original.n_vertices or mesh.n_vertices != len(kept):
-            return mesh
-        return restore_vertices(mesh, original, kept)
+        kept, original, internal = self.kept[k], self.originals[k], self.keyframes[k]
+        if mesh.n_vertices != len(kept):
+            return mesh  # refined: no vertex-for-vertex correspondence
+        same = _same_faces(mesh, internal)
+        if len(kept) != original.n_vertices:
+            mesh = restore_vertices(mesh, original, kept)
+        if same and not _same_faces(mesh, original):  # turned for fitting: the file's back
+            mesh = mesh.replace(faces=original.faces, uv=original.uv,
+                                uv_faces=original.uv_faces)
+        return mesh
 
     def _finish(self, t: int, mesh: Mesh, rep: dict) -> None:
         self._mesh[t] = mesh
