@@ -246,10 +246,10 @@ def test_wrap_command_writes_wrapped_meshes_with_the_uv_map(tmp_path, capsys):
     w = read_mesh(out / "frame_1_wrapped.obj")
     np.testing.assert_allclose(w.uv[: len(key.uv)], key.uv, atol=1e-6)  # OBJ text precision
     assert fidelity(w, midgut_mesh(1)).target_to_wrapped.max <= 1.0
-    # --method accepts every registered propagation method
+    # --method accepts every registered propagation method, and auto
     choices = next(a for a in build_parser()._subparsers._group_actions[0].choices["wrap"]
                    ._actions if a.dest == "method").choices
-    assert set(choices) == set(METHODS)
+    assert set(choices) == set(METHODS) | {"auto"}
     # a keyframe without UV map is a user error (exit 2, one line)
     assert main(["wrap", paths[0], paths[1], "--out", str(out), "-q"]) == 2
     assert "no UV map" in capsys.readouterr().err

@@ -726,6 +726,8 @@ class FrameRun:
 
         k = self.frames[t].keyframe
         kept, original, internal = self.kept[k], self.originals[k], self.keyframes[k]
+        if mesh is internal:  # fixed: the keyframe itself
+            return original
         if mesh.n_vertices != len(kept):
             return mesh  # refined: no vertex-for-vertex correspondence
         same = _same_faces(mesh, internal)
