@@ -1,48 +1,28 @@
-"""The regime engine: how one frame of a movie is wrapped, and in which order the frames go.
+"""The regime engine's steps on one frame: registration, the regime's step, the Moebius
+candidates, relaxation, pattern alignment and its start, the frame's report.
 
-Every front end runs this module: :func:`tissuecarto.propagation.propagate`, ``tissuecarto
-wrap``, ``tissuecarto movie run``, the napari step widget. A regime on one frame is a chain
-of small steps, each a function here:
-
-- :func:`register_then_wrap`: ICP of the start onto the frame, then a shrink-wrap;
-- :func:`run_step`: the regime's own step (:data:`tissuecarto.propagation.METHODS`);
-- :func:`moebius_candidates`: the Moebius map and two registered alternatives, the least
-  distorted kept;
-- :func:`relax`: tangential relaxation towards the registered start;
-- :func:`align_pattern` and :func:`alignment_start`: sliding the wrap along the surface
-  until the image matches a reference frame's.
-
-:func:`wrap_frame` runs them for one regime (``auto``: the first of ``fixed, rigid,
-shrinkwrap, moebius`` whose fidelity is within the threshold) and :func:`frame_report`
-measures the result. :func:`plan_frames` says where each frame starts from, and
-:func:`wrap_frames` runs a whole plan (independent frames on an executor, chained ones in
-turn). Options are the typed dataclasses of :mod:`tissuecarto.options`.
-
-A step that cannot run is a :class:`StepSkippedWarning` and an entry in the frame report's
-``skipped`` (step -> reason); ``steps`` lists the ones that ran.
+See :mod:`tissuecarto.regimes`.
 """
 
 from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from .geometry import SurfaceLocator
-from .mesh import Mesh
-from .options import AUTO_ORDER, REGISTER_KINDS, PatternOptions, RelaxOptions, WrapOptions
+from ..geometry import SurfaceLocator
+from ..mesh import Mesh
+from ..options import AUTO_ORDER, REGISTER_KINDS, PatternOptions, RelaxOptions, WrapOptions
 
 __all__ = [
-    "AUTO_ORDER",
+    "ICP_TIE",
+    "PREALIGN_TRIMS",
+    "SCORE_KEEP",
     "FitWarning",
-    "FrameRun",
-    "FrameWrap",
+    "Pattern",
     "StepSkippedWarning",
-    "VolumeSource",
     "align_frame",
     "align_pattern",
     "alignment_start",
@@ -51,14 +31,14 @@ __all__ = [
     "is_chained",
     "jsonable",
     "moebius_candidates",
-    "plan_frames",
     "register_then_wrap",
     "relax",
+    "run_regime",
     "run_step",
+    "same_faces",
     "trimmed_registration",
     "trimmed_score",
     "wrap_frame",
-    "wrap_frames",
 ]
 
 ICP_TIE = 1.02  # chained ICP: residuals this close fit equally well (see register_then_wrap)
@@ -87,14 +67,13 @@ def _ran(extra: dict, step: str) -> dict:
     return dict(extra, steps=list(extra.get("steps") or []) + [step])
 
 
-def _same_faces(a: Mesh, b: Mesh) -> bool:
+def same_faces(a: Mesh, b: Mesh) -> bool:
     return a.faces.shape == b.faces.shape and np.array_equal(a.faces, b.faces)
 
 
-# ------------------------------------------------------------------------------ planning
 def is_chained(regime: str) -> bool:
     """Whether a regime's frames start from the neighbouring frame's wrap (``auto``: yes)."""
-    from .propagation import METHODS
+    from ..propagation import METHODS
 
     if regime == "auto":
         return True
@@ -104,47 +83,6 @@ def is_chained(regime: str) -> bool:
     return METHODS[regime].chained
 
 
-def plan_frames(times: list[int], keys: list[int], regimes: dict[int, str],
-                direction: str = "both") -> dict[int, tuple[int, int | None]]:
-    """For every time index: (keyframe time, source time), where source is the neighbouring
-    frame a chained regime starts from (None: start from the keyframe).
-
-    Parameters
-    ----------
-    times : list of int
-        Frame time indices, increasing.
-    keys : list of int
-        Keyframe time indices (a subset of ``times``).
-    regimes : dict
-        Regime per time index.
-    direction : {'forward', 'backward', 'both'}
-        ``both``: the nearer keyframe (ties to the earlier); ``forward``: the nearest at or
-        before the frame (frames before the first keyframe: the first); ``backward``: the
-        nearest at or after it (frames after the last: the last).
-    """
-    if direction not in ("forward", "backward", "both"):
-        raise ValueError(f"direction must be 'forward', 'backward' or 'both', got {direction!r}")
-    keys = sorted(keys)
-    pos = {t: i for i, t in enumerate(times)}
-    out: dict[int, tuple[int, int | None]] = {}
-    for t in times:
-        if t in keys:
-            out[t] = (t, None)
-            continue
-        before = [k for k in keys if k < t]
-        after = [k for k in keys if k > t]
-        if direction == "forward":
-            k = before[-1] if before else after[0]
-        elif direction == "backward":
-            k = after[0] if after else before[-1]
-        else:
-            cands = ([before[-1]] if before else []) + ([after[0]] if after else [])
-            k = min(cands, key=lambda c: (abs(pos[c] - pos[t]), c))
-        src = times[pos[t] - (1 if k < t else -1)]
-        out[t] = (k, src if is_chained(regimes[t]) else None)
-    return out
-
-
 # ------------------------------------------------------------------------------ measures
 def fidelity_score(fid: dict) -> float:
     """A frame's fit in one number: the larger p95 distance of the two ways (µm)."""
@@ -152,7 +90,7 @@ def fidelity_score(fid: dict) -> float:
 
 
 def _distortion_p95(mesh: Mesh, keyframe: Mesh) -> float:
-    from .metrics import area_distortion
+    from ..metrics import area_distortion
 
     if mesh.faces.shape != keyframe.faces.shape:
         return float("inf")
@@ -186,7 +124,7 @@ def trimmed_registration(keyframe: Mesh, target: Mesh, scale: bool, shear: bool
     trim : float
         The trim that produced it.
     """
-    from .registration import register as register_fn
+    from ..registration import register as register_fn
 
     locator = SurfaceLocator(target.vertices, target.faces)
     best = None
@@ -203,7 +141,7 @@ def _icp(start: Mesh, target: Mesh, kind: str, initial: np.ndarray | None,
          trim: float | None) -> tuple[np.ndarray, dict]:
     """Point-to-point ICP of ``start`` onto ``target`` (point-to-plane leaves sliding along the
     surface unconstrained, and that sliding is the drift a movie must avoid)."""
-    from .registration import register
+    from ..registration import register
 
     scale, shear = _AFFINE[kind]
     if initial is not None:
@@ -242,7 +180,7 @@ def run_step(regime: str, source: Mesh, target: Mesh, keyframe: Mesh, options: W
     """A regime's bare step (``fixed``, ``rigid``, ``shrinkwrap``, ``moebius``) with its typed
     options. A step that flipped edges (the Delaunay cleanup of shrink-wrapping) gets the
     source's connectivity back: a movie needs the keyframe's in every frame."""
-    from .propagation import step_function
+    from ..propagation import step_function
 
     step = step_function(regime)
     kwargs = options.regime(regime).step_kwargs() if regime != "fixed" else {}
@@ -265,9 +203,9 @@ def relax(mesh: Mesh, extra: dict, start: Mesh, keyframe: Mesh, target: Mesh,
     wrap). It undoes part of the tangential sliding of closest-point fitting."""
     if options.energy == "none":
         return mesh, _skip(extra, "relax", "relax = 'none'", warn=False)
-    if not (_same_faces(mesh, keyframe) and _same_faces(mesh, start)):
+    if not (same_faces(mesh, keyframe) and same_faces(mesh, start)):
         return mesh, _skip(extra, "relax", "the wrap's faces differ from its start's")
-    from .relax import relax_on_surface
+    from ..relax import relax_on_surface
 
     T = np.asarray(extra["registration"]["transform"], dtype=np.float64)
     # anchor: a pull towards the wrap, so the relaxation corrects where the wrap slid (a
@@ -287,8 +225,8 @@ def moebius_candidates(target: Mesh, keyframe: Mesh, options: WrapOptions
     fidelity is within 1.5x (+ 0.05 µm) of the Moebius wrap's. The one with the lowest area
     distortion (p95 of the |log2 area ratio| to the keyframe) is kept. Every candidate starts
     from the keyframe, so frames stay independent."""
-    from .metrics import fidelity
-    from .registration import procrustes
+    from ..metrics import fidelity
+    from ..registration import procrustes
 
     wrapped, extra = run_step("moebius", keyframe, target, keyframe, options)
     if options.register == "none" or wrapped.n_vertices != keyframe.n_vertices:
@@ -346,9 +284,9 @@ def align_pattern(mesh: Mesh, extra: dict, target: Mesh, options: PatternOptions
     if pattern is None:
         return mesh, extra
     volume, ref_mesh, ref_volume = pattern
-    if not _same_faces(mesh, ref_mesh):
+    if not same_faces(mesh, ref_mesh):
         return mesh, _skip(extra, "pattern", "the wrap's faces differ from its reference's")
-    from .stabilize import align_to_pattern
+    from ..stabilize import align_to_pattern
 
     aligned, rep = align_to_pattern(mesh if start is None else start, volume, ref_mesh,
                                     ref_volume, target, iterations=options.iterations,
@@ -377,8 +315,8 @@ def alignment_start(own: Mesh, aligned: Mesh, unaligned: Mesh, target: Mesh,
     report : dict
         ``chosen`` and each candidate's ``mismatch``.
     """
-    from .registration import rigid_step
-    from .stabilize import carry_alignment, pattern_mismatch
+    from ..registration import rigid_step
+    from ..stabilize import carry_alignment, pattern_mismatch
 
     volume, ref_mesh, ref_volume = pattern
     cands: dict[str, Mesh] = {"own": own}
@@ -423,14 +361,14 @@ def frame_report(wrapped: Mesh, extra: dict, regime: str, target: Mesh, keyframe
     differ), ``n_vertices``, ``seconds``, ``steps`` (those that ran), ``skipped`` (step ->
     reason) and ``step`` (the steps' own reports).
     """
-    from .metrics import area_distortion, fidelity, flipped_uv_triangles
+    from ..metrics import area_distortion, fidelity, flipped_uv_triangles
 
     if fid is None:
         fid = fidelity(wrapped, target).as_dict()
     if wrapped.uv is None:
         wrapped = wrapped.replace(uv=keyframe.uv, uv_faces=keyframe.uv_faces)
     distortion = None  # a step that refined the mesh has no face-to-face reference
-    if _same_faces(wrapped, keyframe):
+    if same_faces(wrapped, keyframe):
         dist = np.abs(area_distortion(wrapped, keyframe))
         dist = dist[np.isfinite(dist)]
         if dist.size:
@@ -451,7 +389,7 @@ def _choose_regime(regime: str, source: Mesh, target: Mesh, keyframe: Mesh,
                    options: WrapOptions) -> tuple[str, Mesh, dict, dict, dict]:
     """The regime's wrap (``auto``: the first candidate within the fidelity threshold, else
     the best): (regime used, mesh, extra, fidelity, tried)."""
-    from .metrics import fidelity
+    from ..metrics import fidelity
 
     best, tried = None, {}
     for r in (AUTO_ORDER if regime == "auto" else (regime,)):
@@ -536,320 +474,3 @@ def align_frame(wrapped: Mesh, report: dict, target: Mesh, keyframe: Mesh,
     return wrapped, _check_fit(rep, options)
 
 
-# ------------------------------------------------------------------------------ the frames
-class VolumeSource:
-    """The images of a movie's frames for pattern alignment: volumes in memory or file paths
-    read on demand (the last few kept). Picklable without its cache, so a worker task can
-    carry it and read its own frames.
-
-    Parameters
-    ----------
-    images : dict
-        Time index -> :class:`tissuecarto.io.volumes.Volume` or a path.
-    axes, voxel_size
-        For files (see :func:`tissuecarto.io.volumes.read_volume`).
-    channels : sequence of int
-        The channels used (empty: all).
-    """
-
-    def __init__(self, images: dict, *, axes: str | None = None, voxel_size=None,
-                 channels: Iterable[int] = ()):
-        self.images, self.axes, self.voxel_size = dict(images), axes, voxel_size
-        self.channels = list(channels)
-        self._cache: dict = {}
-
-    def __getstate__(self):
-        return dict(self.__dict__, _cache={})
-
-    def identity(self, t: int) -> Any:
-        """What frame t's image is, for a hash (a path's size and mtime)."""
-        import os
-        from pathlib import Path
-
-        im = self.images[t]
-        if isinstance(im, (str, os.PathLike)):
-            st = os.stat(im)
-            return {"path": str(Path(im).resolve()), "size": st.st_size,
-                    "mtime_ns": st.st_mtime_ns}
-        return f"<volume {id(im)}>"
-
-    def __call__(self, t: int):
-        """Frame t's volume (its channels), in memory."""
-        if t not in self._cache:
-            im = self.images[t]
-            if not hasattr(im, "data"):
-                from .io.volumes import read_volume
-
-                im = read_volume(im, axes=self.axes, voxel_size=self.voxel_size)
-            data = np.asarray(im.data)
-            v = im.replace(data=data[self.channels] if self.channels else data)
-            while len(self._cache) >= 3:  # this frame, its reference, the keyframe
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[t] = v
-        return self._cache[t]
-
-
-@dataclass(frozen=True)
-class FrameWrap:
-    """How one frame is wrapped: its keyframe, the frame it starts from (None: the keyframe),
-    its regime."""
-
-    t: int
-    keyframe: int
-    source: int | None
-    regime: str
-
-
-def pattern_frame(f: FrameWrap, options: WrapOptions, have_images: bool = True
-                  ) -> tuple[str, int] | None:
-    """(kind, the frame whose image frame f is aligned to), or None."""
-    if not have_images or f.t == f.keyframe:
-        return None
-    kind = options.pattern_options(f.regime).reference
-    if kind == "none" or (kind == "previous" and f.source is None):
-        return None
-    return kind, (f.source if kind == "previous" else f.keyframe)
-
-
-def warm_starts(frames: dict[int, FrameWrap], times: list[int], options: WrapOptions,
-                have_images: bool = True) -> dict[int, int]:
-    """Moebius frames whose alignment to the keyframe's pattern starts from the neighbouring
-    frame's (``pattern_start = 'neighbour'``): frame -> that neighbour (towards the
-    keyframe)."""
-    popt = options.pattern_options("moebius")
-    if not have_images or popt.start != "neighbour" or popt.reference != "keyframe":
-        return {}
-    pos = {t: i for i, t in enumerate(times)}
-    return {t: times[pos[t] - (1 if f.keyframe < t else -1)] for t, f in frames.items()
-            if f.regime == "moebius" and t != f.keyframe}
-
-
-def _record_warnings(fn: Callable, *args) -> tuple[Any, list[dict]]:
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        out = fn(*args)
-    return out, [{"category": w.category.__name__, "message": str(w.message)} for w in caught]
-
-
-def fitting_keyframe(keyframe: Mesh) -> tuple[Mesh, np.ndarray]:
-    """The keyframe as the solvers use it: on its used vertices
-    (:func:`tissuecarto.hygiene.drop_unused_vertices`; ``kept``: their indices in the file),
-    its faces oriented consistently and, closed, outward, like the targets
-    (:func:`fitting_target`). The mesh itself when nothing needs changing."""
-    from .hygiene import drop_unused_vertices, orient_faces
-
-    compact, kept = drop_unused_vertices(keyframe)
-    oriented, _ = orient_faces(compact, outward=True)
-    return oriented, kept
-
-
-def fitting_target(target: Mesh, keyframe: Mesh) -> Mesh:
-    """A frame's surface as the solvers use it (:func:`tissuecarto.hygiene.surface_for_fitting`:
-    unused and duplicate vertices, zero-area faces, winding); an open surface wound opposite
-    to the keyframe is turned to match it."""
-    from .hygiene import diagnose_mesh, surface_for_fitting
-
-    out = surface_for_fitting(target)
-    d = diagnose_mesh(out, reference=keyframe)
-    if d.signed_volume is None and d.opposite_winding:
-        out = out.replace(faces=out.faces[:, ::-1].copy(),
-                          uv_faces=None if out.uv_faces is None else out.uv_faces[:, ::-1].copy())
-    return out
-
-
-def _wrap_task(source: Mesh, target: Mesh, keyframe: Mesh, regime: str, options: WrapOptions,
-               pattern: tuple | None) -> tuple[Mesh, dict]:
-    """One frame's wrap in a worker. ``pattern``: (VolumeSource, t, reference t) for an
-    independent frame (the keyframe is the reference wrap; the volumes are read here, so a
-    task carries file names, not images), or a ready (Volume, Mesh, Volume). Warnings are
-    recorded in the report's ``warnings``."""
-    if pattern is not None and isinstance(pattern[0], VolumeSource):
-        vs, t, ref = pattern
-        pattern = (vs(t), keyframe, vs(ref))
-    (mesh, rep), caught = _record_warnings(wrap_frame, source, target, keyframe, regime,
-                                           options, pattern)
-    return mesh, dict(rep, warnings=caught)
-
-
-def _keyframe_report(key: Mesh, target: Mesh) -> tuple[Mesh, dict]:
-    mesh, rep = frame_report(key, {"steps": [], "skipped": {}}, "keyframe", target, key)
-    return mesh, dict(rep, warnings=[])
-
-
-class FrameRun:
-    """A plan's frames being wrapped, in two phases (:func:`wrap_frames` runs both).
-
-    - :meth:`independent`: the keyframes, then the frames that start from their keyframe, on
-      an executor;
-    - :meth:`in_turn`: walking away from each keyframe, the Moebius alignments that start
-      from their neighbour's, then the chained frames, each from its neighbour's wrap.
-
-    ``result`` maps each time index to (mesh, report). Parameters: see :func:`wrap_frames`.
-    """
-
-    def __init__(self, frames: list[FrameWrap], targets: dict[int, Mesh],
-                 keyframes: dict[int, Mesh], options: WrapOptions, *,
-                 times: list[int] | None = None, volumes: VolumeSource | None = None,
-                 done: dict | None = None,
-                 on_wrapped: Callable[[int, Mesh, dict], None] | None = None):
-        self.frames = {f.t: f for f in frames}
-        self.times = list(times or sorted(self.frames))
-        self.pos = {t: i for i, t in enumerate(self.times)}
-        self.originals = dict(keyframes)
-        # keyframes on their used vertices (solvers ignore the others; results get them
-        # back), wound like the targets; targets usable whatever the file
-        prepared = {k: fitting_keyframe(m) for k, m in keyframes.items()}
-        self.keyframes = {k: c for k, (c, _) in prepared.items()}
-        self.kept = {k: kept for k, (_, kept) in prepared.items()}
-        self.targets = {t: fitting_target(m, self.keyframes[self.frames[t].keyframe])
-                        if t in self.frames else m for t, m in targets.items()}
-        self.options, self.volumes, self.on_wrapped = options, volumes, on_wrapped
-        self.result: dict[int, tuple[Mesh, dict]] = dict(done or {})
-        self._mesh = {t: self._compact(t, m) for t, (m, _) in self.result.items()}
-        self.warm = warm_starts(self.frames, self.times, options, volumes is not None)
-        self.todo = [t for t in self.times if t in self.frames and t not in self.result]
-        self.unaligned: dict[int, tuple[Mesh, dict]] = {}
-        self.need: set[int] = set()
-
-    def _compact(self, t: int, mesh: Mesh) -> Mesh:
-        """A wrap in the keyframe's indexing, on the keyframe's used vertices."""
-        k = self.frames[t].keyframe
-        kept, original, internal = self.kept[k], self.originals[k], self.keyframes[k]
-        if internal is original or not _same_faces(mesh, original):
-            return mesh
-        return internal.with_vertices(mesh.vertices[kept])
-
-    def _restore(self, t: int, mesh: Mesh) -> Mesh:
-        """A wrap back in its keyframe's vertex, face and UV indexing (unused vertices where
-        the keyframe has them, its winding)."""
-        from .hygiene import restore_vertices
-
-        k = self.frames[t].keyframe
-        kept, original, internal = self.kept[k], self.originals[k], self.keyframes[k]
-        if mesh is internal:  # fixed: the keyframe itself
-            return original
-        if mesh.n_vertices != len(kept):
-            return mesh  # refined: no vertex-for-vertex correspondence
-        same = _same_faces(mesh, internal)
-        if len(kept) != original.n_vertices:
-            mesh = restore_vertices(mesh, original, kept)
-        if same and not _same_faces(mesh, original):  # turned for fitting: the file's back
-            mesh = mesh.replace(faces=original.faces, uv=original.uv,
-                                uv_faces=original.uv_faces)
-        return mesh
-
-    def _finish(self, t: int, mesh: Mesh, rep: dict) -> None:
-        self._mesh[t] = mesh
-        k = self.frames[t].keyframe
-        out = self.originals[k] if t == k else self._restore(t, mesh)
-        unused = self.originals[k].n_vertices - len(self.kept[k])
-        if unused:
-            rep = dict(rep, unused_keyframe_vertices=int(unused))
-        self.result[t] = (out, rep)
-        if self.on_wrapped is not None:
-            self.on_wrapped(t, out, rep)
-
-    def _reference(self, t: int) -> int | None:
-        choice = pattern_frame(self.frames[t], self.options, self.volumes is not None)
-        return None if choice is None else choice[1]
-
-    def _pattern(self, t: int) -> Pattern | None:
-        ref = self._reference(t)
-        return None if ref is None else (self.volumes(t), self._mesh[ref], self.volumes(ref))
-
-    def _away(self, ts) -> list[int]:
-        """``ts`` in order of distance from their keyframes."""
-        return sorted(ts, key=lambda t: abs(self.pos[t] - self.pos[self.frames[t].keyframe]))
-
-    def independent_frames(self) -> list[int]:
-        """The frames :meth:`independent` computes (keyframes excluded)."""
-        fr = self.frames
-        indep = [t for t in self.todo if t != fr[t].keyframe and fr[t].source is None]
-        # the neighbours warm-started frames start from, whose own wraps were loaded: their
-        # unaligned wraps are needed again
-        self.need = {self.warm[t] for t in indep if t in self.warm
-                     and self.warm[t] in self.warm} - set(indep)
-        return indep + sorted(self.need)
-
-    def independent(self, executor=None) -> None:
-        """Keyframes, then the frames that start from their keyframe (the warm-started
-        Moebius frames without their alignment)."""
-        from .parallel import SerialExecutor
-
-        for t in [t for t in self.todo if t == self.frames[t].keyframe]:
-            self._finish(t, *_keyframe_report(self.keyframes[t], self.targets[t]))
-        indep = self.independent_frames()
-        tasks = []
-        for t in indep:
-            key = self.keyframes[self.frames[t].keyframe]
-            ref = self._reference(t)
-            pat = None if ref is None or t in self.warm else (self.volumes, t, ref)
-            tasks.append((key, self.targets[t], key, self.frames[t].regime, self.options, pat))
-        for i, (mesh, rep) in (executor or SerialExecutor()).run(_wrap_task, tasks):
-            t = indep[i]
-            if t in self.warm:
-                self.unaligned[t] = (mesh, rep)
-            else:
-                self._finish(t, mesh, rep)
-
-    def in_turn(self) -> None:
-        """The warm-started alignments, then the chained frames, walking away from the
-        keyframes."""
-        for t in self._away(t for t in self.unaligned if t not in self.need):
-            f, (mesh, rep) = self.frames[t], self.unaligned[t]
-            n, pat = self.warm[t], self._pattern(t)
-            start = None
-            if n in self.unaligned and n in self.result:
-                start, choice = alignment_start(mesh, self._mesh[n], self.unaligned[n][0],
-                                                self.targets[t], pat)
-                rep = dict(rep, step=dict(rep.get("step") or {}, pattern_start=choice))
-            (mesh, rep2), caught = _record_warnings(align_frame, mesh, rep, self.targets[t],
-                                                    self.keyframes[f.keyframe], self.options,
-                                                    pat, start)
-            self._finish(t, mesh, dict(rep2, warnings=list(rep.get("warnings") or []) + caught))
-        for t in self._away(t for t in self.todo if t not in self.result):
-            f = self.frames[t]
-            mesh, rep = _wrap_task(self._mesh[f.source], self.targets[t],
-                                   self.keyframes[f.keyframe], f.regime, self.options,
-                                   self._pattern(t))
-            self._finish(t, mesh, rep)
-
-
-def wrap_frames(frames: list[FrameWrap], targets: dict[int, Mesh], keyframes: dict[int, Mesh],
-                options: WrapOptions, *, times: list[int] | None = None,
-                volumes: VolumeSource | None = None, done: dict | None = None,
-                executor=None, on_wrapped: Callable[[int, Mesh, dict], None] | None = None
-                ) -> dict[int, tuple[Mesh, dict]]:
-    """Wrap every frame of a plan: keyframes, the independent frames (on ``executor``), then,
-    in turn, the warm-started Moebius alignments and the chained frames (:class:`FrameRun`).
-
-    Parameters
-    ----------
-    frames : list of FrameWrap
-        From :func:`plan_frames`.
-    targets : dict
-        Time index -> the frame's surface.
-    keyframes : dict
-        Keyframe time index -> keyframe mesh (UV map).
-    options : WrapOptions
-    times : list of int, optional
-        Every time index in order (default: the frames').
-    volumes : VolumeSource, optional
-        The frames' images: the pattern alignment runs only with them.
-    done : dict, optional
-        Time index -> (mesh, report) already wrapped (a resumed run): not redone.
-    executor : tissuecarto.parallel.Executor, optional
-        Runs the independent frames (default: serially, here).
-    on_wrapped : callable, optional
-        ``on_wrapped(t, mesh, report)`` as each frame is finished (to save it).
-
-    Returns
-    -------
-    dict
-        Time index -> (mesh, report) for every frame, ``done`` ones included.
-    """
-    run = FrameRun(frames, targets, keyframes, options, times=times, volumes=volumes,
-                   done=done, on_wrapped=on_wrapped)
-    run.independent(executor)
-    run.in_turn()
-    return run.result
