@@ -81,7 +81,7 @@ def _run(args: argparse.Namespace) -> int:
               file=sys.stderr, leave=False) as bar, warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", FlippedUVWarning)
         proj = project(mesh, volume, offsets=args.offsets, grid=args.grid, order=args.order,
-                       margin=args.margin, progress=bar.update)
+                       margin=args.margin, progress=_whole_steps(bar))
     n_flip = int(proj.params.get("n_flipped_uv", 0))
     for w in caught:
         if not issubclass(w.category, FlippedUVWarning):
@@ -102,3 +102,18 @@ def _run(args: argparse.Namespace) -> int:
     elif n_flip:
         print(f"warning: {n_flip} flipped UV triangles", file=sys.stderr)
     return 0
+
+
+def _whole_steps(bar):
+    """A progress callback for ``project``: its fractional layer counts add up, the bar
+    counts whole layers (it printed ``0.39174929065578473/9``)."""
+    done = [0.0]
+
+    def update(x: float) -> None:
+        done[0] += x
+        whole = min(int(done[0] + 1e-6), bar.total) - bar.n
+        if whole > 0:
+            bar.update(whole)
+
+    return update
+
