@@ -177,27 +177,42 @@ def _record_warnings(fn: Callable, *args) -> tuple[Any, list[dict]]:
 
 def fitting_keyframe(keyframe: Mesh) -> tuple[Mesh, np.ndarray]:
     """The keyframe as the solvers use it: on its used vertices
-    (:func:`tissuecarto.hygiene.drop_unused_vertices`; ``kept``: their indices in the file),
-    its faces oriented consistently and, closed, outward, like the targets
-    (:func:`fitting_target`). The mesh itself when nothing needs changing."""
-    from ..hygiene import drop_unused_vertices, orient_faces
+    (:func:`tissuecarto.hygiene.drop_unused_vertices`; ``kept``: their indices in the file).
+    The mesh itself when it has no unused vertex."""
+    from ..hygiene import drop_unused_vertices
 
-    compact, kept = drop_unused_vertices(keyframe)
-    oriented, _ = orient_faces(compact, outward=True)
-    return oriented, kept
+    return drop_unused_vertices(keyframe)
 
 
-def fitting_target(target: Mesh, keyframe: Mesh) -> Mesh:
-    """A frame's surface as the solvers use it (:func:`tissuecarto.hygiene.surface_for_fitting`:
-    unused and duplicate vertices, zero-area faces, winding); an open surface wound opposite
-    to the keyframe is turned to match it."""
+_FLIP = [0, 2, 1]  # the corner order of a face turned over
+
+
+def _turned(mesh: Mesh) -> Mesh:
+    return mesh.replace(faces=mesh.faces[:, _FLIP],
+                        uv_faces=None if mesh.uv_faces is None else mesh.uv_faces[:, _FLIP])
+
+
+def fitting_target(target: Mesh, keyframe: Mesh, keyframe_defects=None) -> Mesh:
+    """A frame's surface as the solvers use it, wound like the keyframe whatever the file.
+
+    :func:`tissuecarto.hygiene.surface_for_fitting` (unused and duplicate vertices,
+    zero-area faces dropped; faces oriented consistently, closed surfaces outward), then
+    turned over where the keyframe is a closed surface wound inward, or an open one wound
+    opposite. ``target`` itself when that gives back its own faces. ``keyframe_defects``:
+    :func:`tissuecarto.hygiene.diagnose_mesh` of the keyframe, if known.
+    """
     from ..hygiene import diagnose_mesh, surface_for_fitting
 
     out = surface_for_fitting(target)
-    d = diagnose_mesh(out, reference=keyframe)
-    if d.signed_volume is None and d.opposite_winding:
-        out = out.replace(faces=out.faces[:, ::-1].copy(),
-                          uv_faces=None if out.uv_faces is None else out.uv_faces[:, ::-1].copy())
+    key = keyframe_defects if keyframe_defects is not None else diagnose_mesh(keyframe)
+    if key.signed_volume is not None:
+        if key.inside_out:
+            out = _turned(out)
+    elif diagnose_mesh(out, reference=keyframe).opposite_winding:
+        out = _turned(out)
+    if out is not target and out.n_vertices == target.n_vertices \
+            and np.array_equal(out.vertices, target.vertices) and same_faces(out, target):
+        return target
     return out
 
 
@@ -241,12 +256,16 @@ class FrameRun:
         self.pos = {t: i for i, t in enumerate(self.times)}
         self.originals = dict(keyframes)
         # keyframes on their used vertices (solvers ignore the others; results get them
-        # back), wound like the targets; targets usable whatever the file
+        # back); targets usable whatever the file, wound like their keyframe
         prepared = {k: fitting_keyframe(m) for k, m in keyframes.items()}
         self.keyframes = {k: c for k, (c, _) in prepared.items()}
         self.kept = {k: kept for k, (_, kept) in prepared.items()}
-        self.targets = {t: fitting_target(m, self.keyframes[self.frames[t].keyframe])
-                        if t in self.frames else m for t, m in targets.items()}
+        from ..hygiene import diagnose_mesh
+
+        defects = {k: diagnose_mesh(m) for k, m in self.keyframes.items()}
+        self.targets = {t: fitting_target(m, self.keyframes[k], defects[k])
+                        if t in self.frames and (k := self.frames[t].keyframe) is not None
+                        else m for t, m in targets.items()}
         self.options, self.volumes, self.on_wrapped = options, volumes, on_wrapped
         self.result: dict[int, tuple[Mesh, dict]] = dict(done or {})
         self._mesh = {t: self._compact(t, m) for t, (m, _) in self.result.items()}
@@ -274,12 +293,8 @@ class FrameRun:
             return original
         if mesh.n_vertices != len(kept):
             return mesh  # refined: no vertex-for-vertex correspondence
-        same = same_faces(mesh, internal)
         if len(kept) != original.n_vertices:
             mesh = restore_vertices(mesh, original, kept)
-        if same and not same_faces(mesh, original):  # turned for fitting: the file's back
-            mesh = mesh.replace(faces=original.faces, uv=original.uv,
-                                uv_faces=original.uv_faces)
         return mesh
 
     def _finish(self, t: int, mesh: Mesh, rep: dict) -> None:
