@@ -118,6 +118,11 @@ def trimmed_registration(keyframe: Mesh, target: Mesh, scale: bool, shear: bool
     that suits the frame's change of shape, and a guard against an ICP that ends in a wrong
     local minimum, e.g. turned about the long axis of a nearly symmetric shape).
 
+    Where principal moments nearly tie (a nearly axisymmetric body: the inertia axes are
+    arbitrary about its long axis), ICP also starts from the inertia alignment nearest the
+    identity, and of transforms that score within ``ICP_TIE`` of the best the smallest turn
+    is kept: the surfaces cannot tell those apart, and a movie's frames turn little.
+
     Returns
     -------
     T : (4, 4) float64
@@ -125,16 +130,28 @@ def trimmed_registration(keyframe: Mesh, target: Mesh, scale: bool, shear: bool
         The trim that produced it.
     """
     from ..registration import register as register_fn
+    from ..registration import rotation_angle
 
     locator = SurfaceLocator(target.vertices, target.faces)
-    best = None
+    found = []
     for trim in PREALIGN_TRIMS:
-        T, _ = register_fn(keyframe, target, scale=scale, shear=shear, prealign=True,
-                           point_to_plane=False, trim=trim)
-        score = trimmed_score(keyframe.transform(T), target, locator)
-        if best is None or score < best[0]:
-            best = (score, np.asarray(T, dtype=np.float64), float(trim))
-    return best[1], best[2]
+        T, info = register_fn(keyframe, target, scale=scale, shear=shear, prealign=True,
+                              point_to_plane=False, trim=trim)
+        starts = [T]
+        if (info.get("inertia") or {}).get("near_ties"):
+            starts.append(register_fn(keyframe, target, scale=scale, shear=shear,
+                                      prealign=True, choose="minimal", point_to_plane=False,
+                                      trim=trim)[0])
+        for T in starts:
+            found.append((trimmed_score(keyframe.transform(T), target, locator),
+                          np.asarray(T, dtype=np.float64), float(trim)))
+    best = min(s for s, _, _ in found)
+    tied = [f for f in found if f[0] <= ICP_TIE * best]
+    if len(tied) > 1 and len(found) > len(PREALIGN_TRIMS):  # near ties: the smallest turn
+        _, T, trim = min(tied, key=lambda f: (float(rotation_angle(f[1])), f[0]))
+    else:
+        _, T, trim = min(found, key=lambda f: f[0])
+    return T, trim
 
 
 def _icp(start: Mesh, target: Mesh, kind: str, initial: np.ndarray | None,
