@@ -310,18 +310,8 @@ def load_config(path: str | os.PathLike, check_files: bool = True) -> MovieConfi
     return parse_config(data, base=path.resolve().parent, source=path, check_files=check_files)
 
 
-def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.PathLike | None = None,
-                 check_files: bool = True) -> MovieConfig:
-    """Validate a movie description given as a dict (the parsed TOML)."""
-    base = Path(base)
-    origin = f"{source}: " if source is not None else ""
-    top = _Fields(data, "", origin)
-
-    def resolve(p: str) -> Path:
-        q = Path(os.path.expanduser(p))
-        return q if q.is_absolute() else (base / q)
-
-    # ---- frames
+def _parse_frames(top: _Fields, origin: str) -> tuple:
+    """``[frames]``: (times, mesh strings, image strings, voxel size, axes, interval)."""
     if not top.has("frames"):
         raise ConfigError(f"{origin}frames: missing table (expected [frames] with mesh/image)")
     fr = _Fields(top.get("frames"), "frames", origin)
@@ -365,10 +355,12 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
     axes = fr.str("axes")
     interval = fr.float("interval", None, positive=True)
     fr.finish()
-    meshes = [resolve(p) for p in meshes_s]
-    images = [resolve(p) for p in images_s]
 
-    # ---- keyframes
+    return times, meshes_s, images_s, voxel, axes, interval
+
+
+def _parse_keyframes(top: _Fields, origin: str, times: list[int], resolve) -> list[Keyframe]:
+    """``[[keyframes]]``, sorted by time index."""
     kf_raw = top.get("keyframes")
     if not isinstance(kf_raw, list) or not kf_raw:
         raise ConfigError(f"{origin}keyframes: expected one or more [[keyframes]] tables with "
@@ -387,8 +379,11 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
     if len({k.t for k in keyframes}) != len(keyframes):
         raise ConfigError(f"{origin}keyframes: two keyframes with the same t")
     keyframes.sort(key=lambda k: k.t)
+    return keyframes
 
-    # ---- wrapping
+
+def _parse_wrapping(top: _Fields, origin: str) -> dict:
+    """``[wrapping]`` and its options: MovieConfig's regime, direction, stretches, options."""
     wr = _Fields(top.get("wrapping", {}), "wrapping", origin)
     regime = wr.str("regime", "shrinkwrap", REGIMES)
     direction = wr.str("direction", "forward", DIRECTIONS)
@@ -421,8 +416,12 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
     except ConfigError as exc:
         raise ConfigError(f"{origin}{exc}") from None
     wr.finish()
+    return {"regime": regime, "direction": direction, "stretches": stretches,
+            "options": options}
 
-    # ---- projection
+
+def _parse_projection(top: _Fields, origin: str) -> dict:
+    """``[projection]``: MovieConfig's projection fields."""
     pr = _Fields(top.get("projection", {}), "projection", origin)
     grid = pr.int("grid", 512, minimum=2)
     offsets = pr.numbers("offsets", [0.0])
@@ -440,6 +439,28 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
         raise pr.fail("order", "an interpolation order 0..5", order)
     dtype = pr.str("dtype", "float32", DTYPES)
     pr.finish()
+    return {"grid": grid, "offsets": tuple(float(o) for o in offsets),
+            "channels": tuple(channels), "normalize": normalize,
+            "quantiles": (float(q[0]), float(q[1])), "order": order, "dtype": dtype}
+
+
+def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.PathLike | None = None,
+                 check_files: bool = True) -> MovieConfig:
+    """Validate a movie description given as a dict (the parsed TOML)."""
+    base = Path(base)
+    origin = f"{source}: " if source is not None else ""
+    top = _Fields(data, "", origin)
+
+    def resolve(p: str) -> Path:
+        q = Path(os.path.expanduser(p))
+        return q if q.is_absolute() else (base / q)
+
+    times, meshes_s, images_s, voxel, axes, interval = _parse_frames(top, origin)
+    meshes = [resolve(p) for p in meshes_s]
+    images = [resolve(p) for p in images_s]
+    keyframes = _parse_keyframes(top, origin, times, resolve)
+    wrapping = _parse_wrapping(top, origin)
+    projection = _parse_projection(top, origin)
 
     # ---- output and run
     ou = _Fields(top.get("output", {}), "output", origin)
@@ -462,9 +483,5 @@ def parse_config(data: dict, base: str | os.PathLike = ".", source: str | os.Pat
     return MovieConfig(
         source=Path(source) if source is not None else None, times=list(times), meshes=meshes,
         images=images, voxel_size=tuple(float(v) for v in voxel) if voxel else None,
-        axes=axes, keyframes=keyframes, regime=regime, direction=direction,
-        stretches=stretches, options=options,
-        grid=grid, offsets=tuple(float(o) for o in offsets), channels=tuple(channels),
-        normalize=normalize, quantiles=(float(q[0]), float(q[1])), order=order, dtype=dtype,
-        interval=interval,
-        output=resolve(folder), workers=workers, scheduler=scheduler)
+        axes=axes, keyframes=keyframes, interval=interval, output=resolve(folder),
+        workers=workers, scheduler=scheduler, **wrapping, **projection)
