@@ -230,6 +230,7 @@ class MovieState:
     bar: Any = None                          # the wrap stages' progress bar
     proj_hash: dict[int, str] = field(default_factory=dict)
     proj_seconds: dict[int, float | None] = field(default_factory=dict)
+    proj_warnings: dict[int, list[dict]] = field(default_factory=dict)
     done: dict[str, list[int]] = field(default_factory=lambda: {"wrap": [], "project": []})
     skipped: dict[str, list[int]] = field(default_factory=lambda: {"wrap": [], "project": []})
     t_start: float = field(default_factory=time.perf_counter)
@@ -386,6 +387,7 @@ def project(state: MovieState) -> MovieState:
                                          "seconds": secs, "warnings": caught},
                                dtype=cfg.dtype)
         state.proj_seconds[t] = secs
+        state.proj_warnings[t] = caught
         state.done["project"].append(t)
         bar.update(1)
     bar.close()
@@ -424,7 +426,7 @@ def report(state: MovieState, *, write: bool = True) -> MovieRun:
     for t in state.cfg.times:
         rep = dict(state.wraps[t][1])
         rep["t"] = t
-        rep["warnings"] = list(rep.get("warnings") or [])
+        rep["warnings"] = list(rep.get("warnings") or []) + state.proj_warnings.get(t, [])
         rep["timings"] = {"wrap": rep.pop("seconds", None),
                           "project": state.proj_seconds.get(t)}
         entries.append(rep)
