@@ -16,6 +16,7 @@ import re
 import shutil
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -281,10 +282,20 @@ def test_align_equals_register(blender):
     assert np.abs(got - exp).max() <= 1e-3, np.abs(got - exp).max()
 
 
-def test_shrinkwrap_equals_shrinkwrap_step(blender):
+def _engine(regime: str, src, tgt):
+    """What every front end gets for one frame: the regime engine through propagate."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return tc.propagate(src, [src, tgt], method=regime, key_index=0,
+                            progress=False).meshes[1]
+
+
+def test_shrinkwrap_equals_the_engines_shrinkwrap(blender):
     cfg = blender.cfg
     src, tgt = _f32(tc.read_mesh(cfg["keyframe"])), _f32(tc.read_mesh(cfg["wrap_target"]))
-    exp, _ = tc.shrinkwrap_step(src, tgt)
+    exp = _engine("shrinkwrap", src, tgt)
+    # the engine's shrink-wrap regime: registration, tissuecarto.shrinkwrap_step, relaxation
+    assert np.abs(exp.vertices - src.vertices).max() > 0.1  # it moved
     arr = blender.arr
     np.testing.assert_array_equal(arr["shrinkwrap_loops"], exp.faces)
     assert np.abs(arr["shrinkwrap_positions"] - exp.vertices).max() <= 1e-3
@@ -292,10 +303,10 @@ def test_shrinkwrap_equals_shrinkwrap_step(blender):
                                atol=1e-5)
 
 
-def test_wrap_moebius_equals_the_library(blender):
+def test_wrap_moebius_equals_the_engines_moebius(blender):
     cfg = blender.cfg
     src, tgt = _f32(tc.read_mesh(cfg["keyframe"])), _f32(tc.read_mesh(cfg["wrap_target"]))
-    exp, _ = tc.wrap_moebius(src, tgt)
+    exp = _engine("moebius", src, tgt)
     np.testing.assert_array_equal(blender.arr["moebius_loops"], exp.faces)
     assert np.abs(blender.arr["moebius_positions"] - exp.vertices).max() <= 1e-3
 

@@ -486,6 +486,27 @@ class TISSUECARTO_OT_align(_Operator, bpy.types.Operator):
             self.report({"INFO"}, f"{obj.name}: residual mean {rep['residual_mean']:.3g} µm")
 
 
+def _engine_step(regime: str):
+    """The regime as every front end runs it (:mod:`tissuecarto.regimes`, through
+    :func:`tissuecarto.propagate`): the active mesh is the keyframe of a two-frame movie whose
+    second frame is the selected mesh's surface (registration, the step, relaxation; no image
+    pattern)."""
+
+    def step(source, target):
+        import warnings
+
+        from ..propagation import propagate
+        from ..regimes import StepSkippedWarning
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", StepSkippedWarning)  # no images: no pattern step
+            res = propagate(source, [source, target], method=regime, key_index=0,
+                            progress=False)
+        return res.meshes[1], res.reports[1]
+
+    return step
+
+
 def _wrap(op, context, step, **options):
     src_obj = context.active_object
     source = mesh_from_object(src_obj)
@@ -510,9 +531,7 @@ class TISSUECARTO_OT_shrinkwrap(_Operator, bpy.types.Operator):
     bl_label = "Shrink-wrap Active to Selected"
 
     def run(self, context):
-        from ..wrapping import shrinkwrap_step
-
-        _wrap(self, context, shrinkwrap_step)
+        _wrap(self, context, _engine_step("shrinkwrap"))
 
 
 class TISSUECARTO_OT_wrap_moebius(_Operator, bpy.types.Operator):
@@ -523,9 +542,7 @@ class TISSUECARTO_OT_wrap_moebius(_Operator, bpy.types.Operator):
     bl_label = "Moebius Wrap Active to Selected"
 
     def run(self, context):
-        from ..moebius import wrap_moebius
-
-        _wrap(self, context, wrap_moebius)
+        _wrap(self, context, _engine_step("moebius"))
 
 
 CLASSES = [
