@@ -5,10 +5,16 @@ from __future__ import annotations
 import argparse
 import time
 
+from ..cli import LazyChoices
+
+
+def _platforms() -> list[str]:
+    from ..blender.extension import PLATFORMS  # imports importlib.metadata: not for --help
+
+    return list(PLATFORMS)
+
 
 def register(subparsers) -> None:
-    from ..blender.extension import PLATFORMS
-
     p = subparsers.add_parser(
         "blender-extension",
         help="write the Blender extension zip (add-on + tissuecarto and dependency wheels)",
@@ -20,7 +26,7 @@ def register(subparsers) -> None:
                     "wheels with pip.",
     )
     p.add_argument("--out", metavar="DIR", default=".", help="output folder (default: .)")
-    p.add_argument("--platform", choices=list(PLATFORMS), default="linux-x64",
+    p.add_argument("--platform", choices=LazyChoices(_platforms), default="linux-x64",
                    help="Blender platform of the dependency wheels (default: %(default)s)")
     p.add_argument("--wheels", metavar="DIR",
                    help="download the dependency wheels into DIR and reuse those already there "
