@@ -314,7 +314,7 @@ class TISSUECARTO_OT_project(_Operator, bpy.types.Operator):
                                       "nearest layout values (hides seams when filtering)")
 
     def run(self, context):
-        from ..projection import project
+        from ..projection import coverage, project
 
         obj = context.active_object
         mesh = mesh_from_object(obj, require_uv=True)
@@ -341,8 +341,10 @@ class TISSUECARTO_OT_project(_Operator, bpy.types.Operator):
                                          "image": _abspath(s.volume_path)})
         obj["tissuecarto_projection"] = {"offsets": offs, "grid": g, "images": [
             images[k, c].name for c in range(proj.n_channels) for k in range(proj.n_layers)]}
+        cov = coverage(proj)  # pixels with data in every channel and layer
         self.report({"INFO"}, f"{proj.n_channels} channel(s) x {proj.n_layers} layer(s), "
-                              f"{g}x{g}, {int(proj.mask.sum())} pixels")
+                              f"{g}x{g}, {cov['finite_pixels']} pixels with data "
+                              f"({100 * cov['finite_fraction']:.1f}%)")
 
 
 class TISSUECARTO_OT_save_projection(_FileOperator, bpy.types.Operator):
