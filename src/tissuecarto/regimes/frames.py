@@ -21,6 +21,8 @@ from .steps import (
     alignment_start,
     frame_report,
     is_chained,
+    moebius_ambiguous,
+    moebius_prefer,
     same_faces,
     wrap_frame,
 )
@@ -184,6 +186,8 @@ def fitting_keyframe(keyframe: Mesh) -> tuple[Mesh, np.ndarray]:
     return drop_unused_vertices(keyframe)
 
 
+_ROTATION_KEYS = ("rotation_choice", "rotation_neighbour", "rotation_candidates",
+                  "prefer_distances")  # FrameRun.follow_neighbour's, in the frame report
 _FLIP = [0, 2, 1]  # the corner order of a face turned over
 
 
@@ -217,16 +221,17 @@ def fitting_target(target: Mesh, keyframe: Mesh, keyframe_defects=None) -> Mesh:
 
 
 def _wrap_task(source: Mesh, target: Mesh, keyframe: Mesh, regime: str, options: WrapOptions,
-               pattern: tuple | None) -> tuple[Mesh, dict]:
+               pattern: tuple | None, prefer: dict | None = None) -> tuple[Mesh, dict]:
     """One frame's wrap in a worker. ``pattern``: (VolumeSource, t, reference t) for an
     independent frame (the keyframe is the reference wrap; the volumes are read here, so a
-    task carries file names, not images), or a ready (Volume, Mesh, Volume). Warnings are
-    recorded in the report's ``warnings``."""
+    task carries file names, not images), or a ready (Volume, Mesh, Volume). ``prefer``: see
+    :func:`~tissuecarto.regimes.steps.moebius_prefer`. Warnings are recorded in the report's
+    ``warnings``."""
     if pattern is not None and isinstance(pattern[0], VolumeSource):
         vs, t, ref = pattern
         pattern = (vs(t), keyframe, vs(ref))
     (mesh, rep), caught = _record_warnings(wrap_frame, source, target, keyframe, regime,
-                                           options, pattern)
+                                           options, pattern, prefer)
     return mesh, dict(rep, warnings=caught)
 
 
@@ -240,8 +245,10 @@ class FrameRun:
 
     - :meth:`independent`: the keyframes, then the frames that start from their keyframe, on
       an executor;
-    - :meth:`in_turn`: walking away from each keyframe, the Moebius alignments that start
-      from their neighbour's, then the chained frames, each from its neighbour's wrap.
+    - :meth:`in_turn`: walking away from each keyframe, the Moebius frames whose rotational
+      alignment was ambiguous wrapped again with the peak consistent with their neighbour's
+      wrap (:meth:`follow_neighbour`), the Moebius alignments that start from their
+      neighbour's, then the chained frames, each from its neighbour's wrap.
 
     ``result`` maps each time index to (mesh, report). Parameters: see :func:`wrap_frames`.
     """
@@ -272,6 +279,7 @@ class FrameRun:
         self.warm = warm_starts(self.frames, self.times, options, volumes is not None)
         self.todo = [t for t in self.times if t in self.frames and t not in self.result]
         self.unaligned: dict[int, tuple[Mesh, dict]] = {}
+        self.ambiguous: dict[int, tuple[Mesh, dict]] = {}  # finished after follow_neighbour
         self.need: set[int] = set()
 
     def _compact(self, t: int, mesh: Mesh) -> Mesh:
@@ -348,13 +356,60 @@ class FrameRun:
             t = indep[i]
             if t in self.warm:
                 self.unaligned[t] = (mesh, rep)
+            elif moebius_ambiguous(rep):
+                self.ambiguous[t] = (mesh, rep)
             else:
                 self._finish(t, mesh, rep)
 
+    def _towards_keyframe(self, t: int) -> int:
+        """The nearest frame towards t's keyframe that has a wrap (the keyframe at last)."""
+        k, i = self.frames[t].keyframe, self.pos[t]
+        step = -1 if self.pos[k] < i else 1
+        while (n := self.times[i + step]) != k and n not in self._mesh:
+            i += step
+        return n
+
+    def follow_neighbour(self, t: int, mesh: Mesh, rep: dict) -> tuple[Mesh, dict]:
+        """An ambiguous Moebius frame wrapped again, with the rotational alignment's peak
+        (within 1 %) whose wrap lies nearest its neighbour's final wrap (towards the keyframe;
+        :func:`~tissuecarto.regimes.steps.moebius_prefer`). The report gets
+        ``rotation_choice`` ('neighbour', or 'top' where the neighbour cannot say),
+        ``rotation_neighbour`` and ``rotation_candidates``. A frame that was not ambiguous is
+        returned as it is."""
+        if not moebius_ambiguous(rep):
+            return mesh, rep
+        f = self.frames[t]
+        key = self.keyframes[f.keyframe]
+        n = self._towards_keyframe(t)
+        n_rep = self.result[n][1] if n in self.result else None
+        prefer = moebius_prefer(rep, self._mesh[n], n_rep, key)
+        if prefer is None:
+            step = rep.get("step") or {}
+            return mesh, dict(rep, rotation_choice="top", rotation_neighbour=n,
+                              rotation_candidates=step.get("rotation_candidates"))
+        ref = self._reference(t)
+        pat = None if ref is None or t in self.warm else (self.volumes, t, ref)
+        mesh2, rep2 = _wrap_task(key, self.targets[t], key, f.regime, self.options, pat,
+                                 prefer)
+        step = rep2.get("step") or {}
+        rep2 = dict(rep2, seconds=float(rep2.get("seconds") or 0.0)
+                    + float(rep.get("seconds") or 0.0),
+                    rotation_choice="neighbour", rotation_neighbour=n,
+                    rotation_candidates=step.get("rotation_candidates"),
+                    prefer_distances=step.get("prefer_distances"))
+        return mesh2, rep2
+
     def in_turn(self) -> None:
-        """The warm-started alignments, then the chained frames, walking away from the
-        keyframes."""
-        for t in self._away(t for t in self.unaligned if t not in self.need):
+        """The ambiguous Moebius frames following their neighbour, the warm-started
+        alignments, then the chained frames, walking away from the keyframes."""
+        moebius = set(self.ambiguous) | set(self.unaligned)
+        for t in self._away(moebius):
+            if t in self.ambiguous:
+                self._finish(t, *self.follow_neighbour(t, *self.ambiguous.pop(t)))
+                continue
+            self.unaligned[t] = self.follow_neighbour(t, *self.unaligned[t])
+            if t in self.need:  # loaded: only its unaligned wrap is needed again
+                continue
             f, (mesh, rep) = self.frames[t], self.unaligned[t]
             n, pat = self.warm[t], self._pattern(t)
             start = None
@@ -365,7 +420,9 @@ class FrameRun:
             (mesh, rep2), caught = _record_warnings(align_frame, mesh, rep, self.targets[t],
                                                     self.keyframes[f.keyframe], self.options,
                                                     pat, start)
-            self._finish(t, mesh, dict(rep2, warnings=list(rep.get("warnings") or []) + caught))
+            kept = {k: v for k, v in rep.items() if k in _ROTATION_KEYS}
+            self._finish(t, mesh, dict(rep2, **kept,
+                                       warnings=list(rep.get("warnings") or []) + caught))
         for t in self._away(t for t in self.todo if t not in self.result):
             f = self.frames[t]
             mesh, rep = _wrap_task(self._mesh[f.source], self.targets[t],

@@ -30,7 +30,9 @@ __all__ = [
     "frame_report",
     "is_chained",
     "jsonable",
+    "moebius_ambiguous",
     "moebius_candidates",
+    "moebius_prefer",
     "register_then_wrap",
     "relax",
     "run_regime",
@@ -192,15 +194,17 @@ def register_then_wrap(start: Mesh, target: Mesh, keyframe: Mesh, options: WrapO
 
 
 # ------------------------------------------------------------------------------ steps
-def run_step(regime: str, source: Mesh, target: Mesh, keyframe: Mesh, options: WrapOptions
-             ) -> tuple[Mesh, dict]:
+def run_step(regime: str, source: Mesh, target: Mesh, keyframe: Mesh, options: WrapOptions,
+             **extra_kwargs) -> tuple[Mesh, dict]:
     """A regime's bare step (``fixed``, ``rigid``, ``shrinkwrap``, ``moebius``) with its typed
-    options. A step that flipped edges (the Delaunay cleanup of shrink-wrapping) gets the
-    source's connectivity back: a movie needs the keyframe's in every frame."""
+    options (and ``extra_kwargs``, e.g. the Moebius step's ``prefer_positions``). A step that
+    flipped edges (the Delaunay cleanup of shrink-wrapping) gets the source's connectivity
+    back: a movie needs the keyframe's in every frame."""
     from ..propagation import step_function
 
     step = step_function(regime)
     kwargs = options.regime(regime).step_kwargs() if regime != "fixed" else {}
+    kwargs.update(extra_kwargs)
     wrapped, extra = step(source, target, keyframe=keyframe, **kwargs)
     extra = _ran(dict(extra), regime)
     if wrapped.n_vertices == source.n_vertices and wrapped.faces.shape == source.faces.shape \
@@ -233,19 +237,23 @@ def relax(mesh: Mesh, extra: dict, start: Mesh, keyframe: Mesh, target: Mesh,
     return relaxed, _ran(dict(extra, relax=dict(rep, energy=options.energy)), "relax")
 
 
-def moebius_candidates(target: Mesh, keyframe: Mesh, options: WrapOptions
-                       ) -> tuple[Mesh, dict]:
+def moebius_candidates(target: Mesh, keyframe: Mesh, options: WrapOptions,
+                       prefer: dict | None = None) -> tuple[Mesh, dict]:
     """The moebius regime: the Moebius map from the keyframe; then, unless ``register ==
     'none'``, two registered alternatives: a transform fitted to its correspondences seeds an
     ICP of the keyframe and a shrink-wrap; and a trimmed ICP from the inertia prealignment, a
     shrink-wrap and a relaxation towards the registered keyframe, considered only where its
     fidelity is within 1.5x (+ 0.05 µm) of the Moebius wrap's. The one with the lowest area
     distortion (p95 of the |log2 area ratio| to the keyframe) is kept. Every candidate starts
-    from the keyframe, so frames stay independent."""
+    from the keyframe, so frames stay independent.
+
+    ``prefer``: keyword arguments of the rotational alignment that pick, among its peaks
+    within 1 %, the one consistent with a neighbour (:func:`moebius_prefer`); the movie engine
+    passes them for a frame whose alignment was ambiguous."""
     from ..metrics import fidelity
     from ..registration import procrustes
 
-    wrapped, extra = run_step("moebius", keyframe, target, keyframe, options)
+    wrapped, extra = run_step("moebius", keyframe, target, keyframe, options, **(prefer or {}))
     if options.register == "none" or wrapped.n_vertices != keyframe.n_vertices:
         return wrapped, extra
     scale, shear = _AFFINE[options.register]
@@ -276,12 +284,40 @@ def moebius_candidates(target: Mesh, keyframe: Mesh, options: WrapOptions
     return wrapped, extra
 
 
+def moebius_ambiguous(report: dict) -> bool:
+    """Whether a frame report's Moebius rotational alignment was ambiguous (its best two peaks
+    within 1 %: the step's ``ambiguous``)."""
+    return report.get("regime") == "moebius" and bool((report.get("step") or {})
+                                                       .get("ambiguous"))
+
+
+def moebius_prefer(report: dict, neighbour: Mesh, neighbour_report: dict | None,
+                   keyframe: Mesh) -> dict | None:
+    """The rotational alignment's ``prefer`` arguments that keep an ambiguous Moebius frame
+    consistent with its neighbour: on the sphere ``prefer_positions``, the neighbour's wrapped
+    vertices (in the keyframe's indexing); on a disk or annulus ``prefer``, the neighbour's
+    alignment ``angle`` (radians; the keyframe's own: 0). None where the neighbour cannot say
+    (another connectivity, no angle)."""
+    domain = (report.get("step") or {}).get("domain")
+    if domain == "sphere":
+        if neighbour.vertices.shape != keyframe.vertices.shape:
+            return None
+        return {"prefer_positions": np.asarray(neighbour.vertices, dtype=np.float64)}
+    if domain in ("disk", "annulus"):
+        if neighbour_report is None or neighbour_report.get("regime") == "keyframe":
+            return {"prefer": 0.0}
+        angle = (neighbour_report.get("step") or {}).get("angle")
+        return None if angle is None else {"prefer": float(angle)}
+    return None
+
+
 def run_regime(regime: str, source: Mesh, target: Mesh, keyframe: Mesh,
-               options: WrapOptions) -> tuple[Mesh, dict]:
+               options: WrapOptions, prefer: dict | None = None) -> tuple[Mesh, dict]:
     """One regime (not ``auto``) on one frame, with its registration and relaxation; the
-    pattern alignment comes after (:func:`frame_report`)."""
+    pattern alignment comes after (:func:`frame_report`). ``prefer``: see
+    :func:`moebius_candidates` (moebius only)."""
     if regime == "moebius":
-        return moebius_candidates(target, keyframe, options)
+        return moebius_candidates(target, keyframe, options, prefer)
     if regime == "shrinkwrap" and options.register != "none":
         wrapped, extra = register_then_wrap(source, target, keyframe, options)
         return relax(wrapped, extra, source, keyframe, target,
@@ -403,7 +439,8 @@ def frame_report(wrapped: Mesh, extra: dict, regime: str, target: Mesh, keyframe
 
 
 def _choose_regime(regime: str, source: Mesh, target: Mesh, keyframe: Mesh,
-                   options: WrapOptions) -> tuple[str, Mesh, dict, dict, dict]:
+                   options: WrapOptions, prefer: dict | None = None
+                   ) -> tuple[str, Mesh, dict, dict, dict]:
     """The regime's wrap (``auto``: the first candidate within the fidelity threshold, else
     the best): (regime used, mesh, extra, fidelity, tried)."""
     from ..metrics import fidelity
@@ -411,7 +448,8 @@ def _choose_regime(regime: str, source: Mesh, target: Mesh, keyframe: Mesh,
     best, tried = None, {}
     for r in (AUTO_ORDER if regime == "auto" else (regime,)):
         t1 = time.perf_counter()
-        wrapped, extra = run_regime(r, source, target, keyframe, options)
+        wrapped, extra = run_regime(r, source, target, keyframe, options,
+                                    prefer if r == "moebius" else None)
         fid = fidelity(wrapped, target).as_dict()
         score = fidelity_score(fid)
         tried[r] = {"score": score, "seconds": time.perf_counter() - t1}
@@ -424,8 +462,8 @@ def _choose_regime(regime: str, source: Mesh, target: Mesh, keyframe: Mesh,
 
 
 def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
-               options: WrapOptions | None = None, pattern: Pattern | None = None
-               ) -> tuple[Mesh, dict]:
+               options: WrapOptions | None = None, pattern: Pattern | None = None,
+               prefer: dict | None = None) -> tuple[Mesh, dict]:
     """Wrap one frame: the regime's steps, its pattern alignment, its report.
 
     Parameters
@@ -443,6 +481,9 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
         or the keyframe) and the reference frame's volume: the wrap (``auto``: the one it
         chose, unless Moebius, whose reference is the keyframe) is then slid along the target
         until the image pattern matches the reference's.
+    prefer : dict, optional
+        The Moebius rotational alignment's choice among near-tied peaks
+        (:func:`moebius_prefer`).
 
     Returns
     -------
@@ -453,7 +494,8 @@ def wrap_frame(source: Mesh, target: Mesh, keyframe: Mesh, regime: str,
     """
     options = options or WrapOptions()
     t0 = time.perf_counter()
-    r, wrapped, extra, fid, tried = _choose_regime(regime, source, target, keyframe, options)
+    r, wrapped, extra, fid, tried = _choose_regime(regime, source, target, keyframe, options,
+                                                   prefer)
     if pattern is not None and (r != "moebius" or regime == "moebius"):
         wrapped, extra = align_pattern(wrapped, extra, target, options.pattern_options(regime),
                                        pattern)
