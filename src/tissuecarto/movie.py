@@ -314,13 +314,26 @@ def wrap(state: MovieState) -> MovieState:
     from .regimes import FrameRun
 
     done = {}
-    for t in state.cfg.times:
+    pos = {t: i for i, t in enumerate(state.cfg.times)}
+    # walking away from the keyframes: a Moebius frame that followed its neighbour's wrap
+    # (an ambiguous rotational alignment) is up to date only with that neighbour's wrap
+    for t in sorted(state.cfg.times,
+                    key=lambda t: abs(pos[t] - pos[state.frames[t].keyframe])):
         if not state.force and state.files.wrap_hash(t) == state.wrap_hash[t]:
-            done[t] = state.files.read_wrap(t)
+            mesh, rep = state.files.read_wrap(t)
+            n = rep.get("rotation_neighbour") if rep.get("rotation_choice") else None
+            if n is not None and (n not in done or rep.get("rotation_neighbour_hash")
+                                  != state.wrap_hash.get(n)):
+                continue
+            done[t] = (mesh, rep)
             state.skipped["wrap"].append(t)
+    state.skipped["wrap"].sort()
 
     def save(t, mesh, rep):
         f = state.frames[t]
+        n = rep.get("rotation_neighbour")
+        if n is not None:  # what it followed (see above)
+            rep = dict(rep, rotation_neighbour_hash=state.wrap_hash[n])
         rep = jsonable(dict(rep, t=t, keyframe=f.keyframe, source=f.source))
         state.files.write_wrap(t, mesh, rep, state.wrap_hash[t])
         state.engine.result[t] = (mesh, rep)
