@@ -53,16 +53,20 @@ def factorize_spd(a: sp.spmatrix) -> Callable[[np.ndarray], np.ndarray]:
     return lambda b: lu.solve(np.asarray(b, dtype=np.float64))
 
 
-def _block_jacobi(a: sp.csr_matrix, block: int):
-    """Preconditioner: the inverses of the (block x block) diagonal blocks of ``a``."""
+def _block_jacobi(a: sp.csr_matrix, block: int, diag_blocks: np.ndarray | None = None):
+    """Preconditioner: the inverses of the (block x block) diagonal blocks of ``a`` (given
+    as ``diag_blocks`` (n, block, block) when known)."""
     from scipy.sparse.linalg import LinearOperator
 
     n = a.shape[0] // block
-    base = block * np.arange(n)
-    d = np.empty((n, block, block))
-    for i in range(block):
-        for j in range(block):
-            d[:, i, j] = np.asarray(a[base + i, base + j]).ravel()
+    if diag_blocks is not None:
+        d = np.array(diag_blocks, dtype=np.float64).reshape(n, block, block)
+    else:
+        base = block * np.arange(n)
+        d = np.empty((n, block, block))
+        for i in range(block):
+            for j in range(block):
+                d[:, i, j] = np.asarray(a[base + i, base + j]).ravel()
     # a block that is singular on its own (a vertex held only through its neighbours) is
     # regularized by its trace
     tr = np.trace(d, axis1=1, axis2=2) / block
@@ -74,7 +78,8 @@ def _block_jacobi(a: sp.csr_matrix, block: int):
 
 
 def solve_spd(a: sp.spmatrix, b: np.ndarray, x0: np.ndarray | None = None, block: int = 1,
-              rtol: float = 1e-8, maxiter: int = 2000) -> np.ndarray:
+              rtol: float = 1e-8, maxiter: int = 2000, *,
+              diag_blocks: np.ndarray | None = None) -> np.ndarray:
     """Solve ``a x = b`` for a sparse symmetric positive definite ``a``, one right-hand side.
 
     Block-Jacobi preconditioned conjugate gradients from ``x0``; falls back to
@@ -93,6 +98,8 @@ def solve_spd(a: sp.spmatrix, b: np.ndarray, x0: np.ndarray | None = None, block
     rtol : float
         Relative residual ``|b - a x| / |b|`` to reach.
     maxiter : int
+    diag_blocks : (k / block, block, block) float64, optional
+        The diagonal blocks of ``a``, when the caller has them (else read from ``a``).
 
     Returns
     -------
@@ -107,7 +114,8 @@ def solve_spd(a: sp.spmatrix, b: np.ndarray, x0: np.ndarray | None = None, block
     if not np.any(b) and x0 is None:
         return np.zeros_like(b)
     x, info = cg(a, b, x0=None if x0 is None else np.asarray(x0, dtype=np.float64).ravel(),
-                 rtol=rtol, atol=0.0, maxiter=maxiter, M=_block_jacobi(a, block))
+                 rtol=rtol, atol=0.0, maxiter=maxiter,
+                 M=_block_jacobi(a, block, diag_blocks))
     if info == 0 and np.all(np.isfinite(x)):
         return x
     return factorize_spd(a)(b)  # an ill-conditioned system: factorize

@@ -63,13 +63,23 @@ _BARY = np.array([[1 / 3, 1 / 3, 1 / 3],
                   [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
 
 
-def _sample_matrix(faces: np.ndarray, n: int) -> sp.csr_matrix:
-    """(m * 7, n) barycentric interpolation of vertex values at the sample points."""
-    m = len(faces)
-    rows = np.repeat(np.arange(m * len(_BARY)), 3)
-    cols = np.repeat(faces, len(_BARY), axis=0).ravel()
-    vals = np.tile(_BARY, (m, 1)).ravel()
-    return sp.csr_matrix((vals, (rows, cols)), shape=(m * len(_BARY), n))
+def _sample_matrix(faces: np.ndarray, n: int, bary: np.ndarray = _BARY) -> sp.csr_matrix:
+    """(m * p, n) barycentric interpolation of vertex values at the ``p`` sample points
+    ``bary`` (p, 3) of each face (default the 7 of :data:`_BARY`)."""
+    m, p = len(faces), len(bary)
+    rows = np.repeat(np.arange(m * p), 3)
+    cols = np.repeat(faces, p, axis=0).ravel()
+    vals = np.tile(bary, (m, 1)).ravel()
+    return sp.csr_matrix((vals, (rows, cols)), shape=(m * p, n))
+
+
+def _vertex_centroid_samples(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    """(n + m, n) samples at the vertices and the face centroids."""
+    return sp.vstack([sp.identity(n, format="csr"),
+                      _sample_matrix(faces, n, _BARY[:1])]).tocsr()
+
+
+_SAMPLES_ON_CONTROLS = _vertex_centroid_samples
 
 
 # volumes up to this many voxels are smoothed whole; larger (and lazy) ones block by block
@@ -164,6 +174,52 @@ def _sample(chans, inv_vs, origin, pts: np.ndarray, grad: bool = False):
     return vals, g
 
 
+def _trilinear_with_gradient(values: np.ndarray, vox: np.ndarray):
+    """Trilinear value (k,) and its exact gradient (k, 3) per voxel of a float32 (z, y, x)
+    array at voxel coordinates ``vox`` (3, k), from one gather of the eight corners (the
+    central differences of :func:`_sample` read six more trilinear samples). NaN outside."""
+    shape = np.asarray(values.shape)
+    ok = np.all((vox >= 0) & (vox <= (shape - 1)[:, None]), axis=0)
+    q = np.where(ok, vox, 0.0)
+    lo = np.minimum(np.floor(q), (shape - 2)[:, None]).astype(np.int64)
+    f = (q - lo).astype(np.float32)
+    flat = values.reshape(-1)
+    sz, sy = int(shape[1] * shape[2]), int(shape[2])
+    base = (lo[0] * shape[1] + lo[1]) * shape[2] + lo[2]
+    c = {(a, b, d): flat.take(base + a * sz + b * sy + d)
+         for a in (0, 1) for b in (0, 1) for d in (0, 1)}
+    fz, fy, fx = f
+    gz, gy, gx = 1 - fz, 1 - fy, 1 - fx
+    # bilinear in (y, x) on the two z planes, and their x / y derivatives
+    pl, dx, dy = [], [], []
+    for a in (0, 1):
+        x0 = c[a, 0, 0] * gx + c[a, 0, 1] * fx
+        x1 = c[a, 1, 0] * gx + c[a, 1, 1] * fx
+        pl.append(x0 * gy + x1 * fy)
+        dy.append(x1 - x0)
+        dx.append((c[a, 0, 1] - c[a, 0, 0]) * gy + (c[a, 1, 1] - c[a, 1, 0]) * fy)
+    val = pl[0] * gz + pl[1] * fz
+    grad = np.stack([pl[1] - pl[0], dy[0] * gz + dy[1] * fz, dx[0] * gz + dx[1] * fz], axis=1)
+    val = np.where(ok, val, np.nan)
+    grad[~ok] = np.nan
+    return val, grad
+
+
+def _sample_exact_gradient(chans, inv_vs, origin, pts: np.ndarray):
+    """Values (c, k) at ``pts`` (k, 3) µm and their trilinear gradients (c, k, 3) per µm
+    (:func:`_trilinear_with_gradient`; axis ``d`` of the positions is axis ``d`` of the
+    volume, as in :func:`_sample`). NaN outside the volume."""
+    vox = ((pts - origin) * inv_vs).T
+    for ch in chans:
+        ch.ensure(vox, 2.0)
+    vals, grads = [], []
+    for ch in chans:
+        v, g = _trilinear_with_gradient(ch.values, vox)
+        vals.append(v.astype(np.float64))
+        grads.append(g.astype(np.float64) * inv_vs)
+    return np.stack(vals), np.stack(grads)
+
+
 def _tangent_frames(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit tangent vectors (n, 3) per vertex, orthogonal to the vertex normal."""
     nv = vertex_normals(vertices, faces)
@@ -255,10 +311,206 @@ def _interleave(n: int, k: int) -> sp.csr_matrix:
                          shape=(n * k, n * k))
 
 
+def _control_points(x: np.ndarray, spacing: float, k: int = 6) -> sp.csr_matrix:
+    """Control points about ``spacing`` µm apart on a surface given by its vertices ``x``
+    (n, 3), and the (n, m) interpolation of values at them to the vertices.
+
+    The controls are the vertices nearest the centroid of the vertices in each cube of side
+    ``spacing`` (one per occupied cube: their number follows the area, not the vertex count).
+    A vertex takes the weighted mean of its ``k`` nearest controls, weights
+    ``(1 - d² / r²)²`` with ``r`` just beyond the ``k``-th nearest distance (a partition of
+    unity, continuous as the nearest set changes, smooth over the spacing). Distances are
+    Euclidean: two sheets of the surface closer than about twice the spacing share controls.
+    """
+    from scipy.spatial import cKDTree
+
+    n = len(x)
+    cell = np.floor((x - x.min(axis=0)) / spacing).astype(np.int64)
+    dims = cell.max(axis=0) + 1
+    _, lab = np.unique((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2],
+                       return_inverse=True)
+    lab = lab.ravel()
+    m = int(lab.max()) + 1
+    cnt = np.bincount(lab, minlength=m).astype(np.float64)
+    cen = np.stack([np.bincount(lab, x[:, d], minlength=m) for d in range(3)], axis=1)
+    cen /= cnt[:, None]
+    # the vertex of each cube nearest its centroid
+    d2 = ((x - cen[lab]) ** 2).sum(axis=1)
+    order = np.lexsort((d2, lab))
+    first = order[np.r_[True, lab[order][1:] != lab[order][:-1]]]
+    ctrl = x[first]
+    kk = min(k, m)
+    dist, idx = cKDTree(ctrl).query(x, k=kk)
+    dist, idx = dist.reshape(n, kk), idx.reshape(n, kk)
+    r = dist[:, -1:] * 1.05 + 1e-9 * spacing
+    w = np.clip(1.0 - (dist / r) ** 2, 0.0, None) ** 2
+    w /= w.sum(axis=1, keepdims=True)
+    return sp.csr_matrix((w.ravel(), (np.repeat(np.arange(n), kk), idx.ravel())), shape=(n, m))
+
+
+def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, cur_inv,
+                       cur_org, loc, h, spacing, smoothness, iterations, anchor,
+                       intensity_smoothness):
+    """:func:`align_to_pattern` with its fields on control points (``spacing`` µm apart)
+    and the image sampled at the vertices: the same energy (data term, membrane smoothness
+    of the 3D displacement, pull towards the start, smooth local gain and offset) restricted
+    to fields interpolated from the controls (a Galerkin reduction of the per-vertex
+    system). The data term uses each sample's gradient projected on the tangent plane, so
+    the controls carry a 3D displacement of which only the tangential part moves the
+    vertices; its normal part is held by the smoothness and the pull."""
+    n = len(x0)
+    n_ch = len(ref_ch)
+    Bs = _SAMPLES_ON_CONTROLS(faces, n)
+    BsT = Bs.T.tocsr()
+    B2T = Bs.power(2).T.tocsr()  # weights of the per-vertex system's diagonal
+    Pr = _control_points(x0, spacing)
+    m = Pr.shape[1]
+    PrT = Pr.T.tocsr()
+    local = intensity_smoothness is not None
+    kc = 3 + 2 * n_ch if local else 3
+    J = _sample(ref_ch, ref_inv, ref_org, Bs @ np.asarray(reference.vertices, dtype=np.float64))
+    gain, off, scale = _intensity_match(J, _sample(cur_ch, cur_inv, cur_org, Bs @ x0))
+    lap = -cotangent_laplacian(x0, faces)
+    lap_mean = max(float(lap.diagonal().mean()), 1e-12)
+    # Galerkin products of the per-vertex operators (fixed: the controls do not move)
+    PLP = (PrT @ lap @ Pr).tocsr()
+    PP = (PrT @ Pr).tocsr()
+    # the normal matrix's fixed block pattern (PLP's: it holds PP's), kc x kc blocks per
+    # pair of controls, and the map from a per-vertex weight w to the pattern's values of
+    # Pr^T diag(w) Pr
+    pat = (abs(PLP) + PP).tocsr()
+    pat.sort_indices()
+    key = np.repeat(np.arange(m, dtype=np.int64), np.diff(pat.indptr)) * m + pat.indices
+    npat = len(key)
+    prc = Pr.tocsr()
+    kv = np.diff(prc.indptr)
+    vv = np.repeat(np.arange(n), kv)
+    # every pair of controls of one vertex
+    start = prc.indptr[:-1]
+    ii = [], []
+    for a in range(int(kv.max())):
+        for b in range(int(kv.max())):
+            sel = (kv > a) & (kv > b)
+            ii[0].append(start[sel] + a)
+            ii[1].append(start[sel] + b)
+    ea, eb = np.concatenate(ii[0]), np.concatenate(ii[1])
+    M = sp.csr_matrix((prc.data[ea] * prc.data[eb],
+                       (np.searchsorted(key, prc.indices[ea] * m + prc.indices[eb]), vv[ea])),
+                      shape=(npat, n))
+
+    def on_pattern(a: sp.csr_matrix) -> np.ndarray:
+        a = a.tocoo()
+        out = np.zeros(npat)
+        np.add.at(out, np.searchsorted(key, a.row.astype(np.int64) * m + a.col), a.data)
+        return out
+
+    plp_v, pp_v = on_pattern(PLP), on_pattern(PP)
+    diag_p = np.searchsorted(key, np.arange(m, dtype=np.int64) * (m + 1))
+    x = x0.copy()
+    lg = np.zeros((n_ch, n))
+    lo = np.zeros((n_ch, n))
+    fn0 = face_normals(x0, faces)
+    res_start = res_end = None
+    used = 0
+
+    def residuals(vals):
+        G = gain * (1.0 + (Bs @ lg.T).T) / scale
+        return G * vals + (off / scale + (Bs @ lo.T).T) - J / scale, G
+
+    for _ in range(int(iterations)):
+        vals, grads = _sample(cur_ch, cur_inv, cur_org, Bs @ x, grad=True)
+        r, G = residuals(vals)
+        g = grads * G[:, :, None]
+        ok = np.isfinite(r) & np.isfinite(g).all(axis=2)
+        r = np.where(ok, r, 0.0)
+        g = np.where(ok[:, :, None], g, 0.0)
+        vals = np.where(ok, vals, 0.0)
+        used = int(ok.any(axis=0).sum())
+        rms = float(np.sqrt((r ** 2).sum() / max(ok.sum(), 1)))
+        res_start = rms if res_start is None else res_start
+        nv = vertex_normals(x, faces)
+        ns_ = Bs @ nv
+        ns_ /= np.maximum(np.linalg.norm(ns_, axis=1), 1e-300)[:, None]
+        gt = g - np.einsum("cki,ki->ck", g, ns_)[:, :, None] * ns_[None]  # tangential
+        # Gauss-Newton normal matrix on the controls: per sample and channel the derivative
+        # q of its residual by the displacement (3, tangential) and its channel's local gain
+        # and offset at the sample; each sample's q q^T lumped onto its vertices by its
+        # barycentric weights (exact for fields constant over a triangle: the controls' are
+        # smooth over several), then the Galerkin product with the interpolation.
+        q = [gt[:, :, d] for d in range(3)]  # (c, ns) each
+        if local:
+            gv = (gain / scale) * vals * ok
+            okf = ok.astype(np.float64)
+        V = np.zeros((npat, kc, kc))
+        for i in range(3):
+            for j in range(i, 3):
+                V[:, i, j] = M @ (BsT @ (q[i] * q[j]).sum(axis=0))
+        if local:
+            for c in range(n_ch):
+                gi, oi = 3 + 2 * c, 4 + 2 * c
+                for i in range(3):
+                    V[:, i, gi] = M @ (BsT @ (q[i][c] * gv[c]))
+                    V[:, i, oi] = M @ (BsT @ (q[i][c] * okf[c]))
+                V[:, gi, gi] = M @ (BsT @ gv[c] ** 2)
+                V[:, gi, oi] = M @ (BsT @ (gv[c] * okf[c]))
+                V[:, oi, oi] = M @ (BsT @ okf[c])
+        iu, ju = np.triu_indices(kc, 1)
+        V[:, ju, iu] = V[:, iu, ju]  # the data term's blocks are symmetric
+        grad_parts = [PrT @ (BsT @ (q[d] * r).sum(axis=0)) for d in range(3)]
+        if local:
+            for c in range(n_ch):
+                grad_parts += [PrT @ (BsT @ (gv[c] * r[c])), PrT @ (BsT @ (okf[c] * r[c]))]
+        # the per-vertex weights of the full system: mean data weight per tangential unknown
+        tan_scale = max(float((B2T @ (gt ** 2).sum(axis=(0, 2))).sum() / (2 * n)), 1e-12)
+        lam = tan_scale * (float(smoothness) / h) ** 2 / lap_mean
+        mu = anchor * tan_scale
+        D = x - x0
+        rd = lam * plp_v + mu * pp_v
+        for d in range(3):
+            V[:, d, d] += rd
+        rhs_r = [PrT @ (lam * (lap @ D[:, d]) + mu * D[:, d]) for d in range(3)]
+        if local:
+            for c in range(n_ch):
+                wg = (gain[c, 0] / scale[c, 0]) ** 2 * float((B2T @ vals[c] ** 2).sum()) / n
+                wo = float((B2T @ ok[c].astype(np.float64)).sum()) / n
+                for j, sc, field in ((3 + 2 * c, wg, lg[c]), (4 + 2 * c, wo, lo[c])):
+                    sc = max(sc, 1e-12)
+                    lam_i = sc * (float(intensity_smoothness) / h) ** 2 / lap_mean
+                    V[:, j, j] += lam_i * plp_v + (anchor * sc) * pp_v
+                    rhs_r.append(PrT @ (lam_i * (lap @ field) + (anchor * sc) * field))
+        # control-major unknowns: (control, kc)
+        rhs = -(np.stack(grad_parts, axis=1) + np.stack(rhs_r, axis=1)).ravel()
+        A = sp.bsr_matrix((V, pat.indices, pat.indptr), shape=(kc * m, kc * m)).tocsr()
+        dblk = V[diag_p]
+        with _one_blas_thread():
+            sol = solve_spd(A, rhs, block=kc, rtol=_RTOL, diag_blocks=dblk)
+        sol = sol.reshape(m, kc).T.ravel()  # block order
+        u = Pr @ sol[:3 * m].reshape(3, m).T  # (n, 3)
+        step = u - np.einsum("ij,ij->i", u, nv)[:, None] * nv
+        dfield = (Pr @ sol[3 * m:].reshape(-1, m).T).T.reshape(-1, 2, n) if local else None
+        frac = 1.0
+        for _half in range(4):  # no triangle may turn over
+            _, _, xn, _ = loc.query(x + frac * step)
+            if (np.einsum("ij,ij->i", face_normals(xn, faces), fn0) > 0).all():
+                break
+            frac *= 0.5
+        else:
+            break
+        x = xn
+        if local:
+            lg += frac * dfield[:, 0]
+            lo += frac * dfield[:, 1]
+    r, _ = residuals(_sample(cur_ch, cur_inv, cur_org, Bs @ x))
+    if res_start is not None:
+        res_end = float(np.sqrt(np.nanmean(r ** 2)))
+    return x, lg, lo, res_start, res_end, used, m
+
+
 def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, target: Mesh,
                      smoothness: float = 16.0, iterations: int = 3, sigma: float = 1.0,
                      anchor: float = 1e-3, intensity_smoothness: float | None = 8.0,
-                     locator: SurfaceLocator | None = None) -> tuple[Mesh, dict]:
+                     locator: SurfaceLocator | None = None, *,
+                     control_spacing: float | None = None) -> tuple[Mesh, dict]:
     """Slide ``mesh`` along ``target`` so that ``volume`` sampled on it matches
     ``reference_volume`` sampled on ``reference`` point for point.
 
@@ -295,6 +547,15 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
         taken for motion. ``None``: one gain and offset per channel (the whole surface).
     locator : SurfaceLocator, optional
         Of ``target``, if already built.
+    control_spacing : float, optional
+        µm: the displacement and intensity fields are smooth over ``smoothness`` and
+        ``intensity_smoothness``, far more than the edges of a fine mesh, so on a fine mesh
+        they are solved on control points this far apart (interpolated to the vertices,
+        :func:`_control_points`) and the image is sampled at the vertices: the unknowns then
+        follow the area, not the vertex count, and the solve's conditioning does not worsen
+        with resolution. Default: half the shorter smoothness length, used when that is at
+        least twice the mean edge length (a coarser mesh is solved per vertex, as before);
+        0: always per vertex.
 
     Returns
     -------
@@ -303,7 +564,9 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
     report : dict
         ``moved_median``/``moved_max`` (µm), ``residual_start``/``residual_end`` (RMS of the
         normalized intensity differences), ``iterations``, ``samples`` (used),
-        ``gain_range`` (the smallest and largest local gain relative to the global one).
+        ``gain_range`` (the smallest and largest local gain relative to the global one),
+        ``controls`` (control points of the fields; the vertex count when solved per
+        vertex).
     """
     faces = np.asarray(mesh.faces, dtype=np.int64)
     x0 = np.asarray(mesh.vertices, dtype=np.float64)
@@ -312,17 +575,39 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
         raise ValueError("align_to_pattern: reference and mesh need the same vertices and faces")
     n = len(x0)
     loc = locator or SurfaceLocator(target.vertices, target.faces)
-    B = _sample_matrix(faces, n)
-    Bc = B.tocoo()
     ref_ch, ref_inv, ref_org = _channels(reference_volume, sigma)
     cur_ch, cur_inv, cur_org = _channels(volume, sigma)
     if len(ref_ch) != len(cur_ch):
         raise ValueError("align_to_pattern: the two volumes need the same channels")
     n_ch = len(ref_ch)
+    edges = x0[faces] - x0[np.roll(faces, 1, axis=1)]
+    h = float(np.linalg.norm(edges, axis=2).mean())
+    local = intensity_smoothness is not None
+    if control_spacing is None:
+        spacing = 0.5 * min(float(smoothness), float(intensity_smoothness) if local
+                            else float(smoothness))
+        spacing = spacing if spacing >= 2.0 * h else 0.0
+    else:
+        spacing = float(control_spacing)
+        if not np.isfinite(spacing) or spacing < 0:
+            raise ValueError(f"align_to_pattern: control_spacing must be >= 0 µm, got "
+                             f"{control_spacing!r}")
+    if spacing > 0:
+        x, lg, lo, res_start, res_end, used, n_ctrl = _align_on_controls(
+            x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, cur_inv, cur_org, loc, h,
+            spacing, smoothness, iterations, anchor, intensity_smoothness)
+        moved = np.linalg.norm(x - x0, axis=1)
+        return mesh.replace(vertices=x), {
+            "moved_median": float(np.median(moved)), "moved_max": float(moved.max()),
+            "residual_start": res_start, "residual_end": res_end,
+            "iterations": int(iterations), "samples": used, "smoothness": float(smoothness),
+            "gain_range": (float(1.0 + lg.min()), float(1.0 + lg.max())) if local
+            else (1.0, 1.0), "controls": int(n_ctrl)}
+    B = _sample_matrix(faces, n)
+    Bc = B.tocoo()
     J = _sample(ref_ch, ref_inv, ref_org, B @ np.asarray(reference.vertices, dtype=np.float64))
     # per channel: affine intensity match of this frame to the reference, then unit spread
     gain, off, scale = _intensity_match(J, _sample(cur_ch, cur_inv, cur_org, B @ x0))
-    local = intensity_smoothness is not None
     # unknowns per vertex: two tangential coordinates, then (gain, offset) per channel
     k = 2 + 2 * n_ch if local else 2
     P = _interleave(n, k)
@@ -330,8 +615,6 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
     lap = -cotangent_laplacian(x0, faces)  # positive semi-definite
     lap_mean = max(float(lap.diagonal().mean()), 1e-12)
     L3 = sp.kron(lap, sp.identity(3), format="csr")
-    edges = x0[faces] - x0[np.roll(faces, 1, axis=1)]
-    h = float(np.linalg.norm(edges, axis=2).mean())
     x = x0.copy()
     # local gain (relative, around 1) and offset (in units of the reference's spread) per
     # channel and vertex
@@ -429,4 +712,5 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
         "moved_median": float(np.median(moved)), "moved_max": float(moved.max()),
         "residual_start": res_start, "residual_end": res_end,
         "iterations": int(iterations), "samples": used, "smoothness": float(smoothness),
-        "gain_range": (float(1.0 + lg.min()), float(1.0 + lg.max())) if local else (1.0, 1.0)}
+        "gain_range": (float(1.0 + lg.min()), float(1.0 + lg.max())) if local else (1.0, 1.0),
+        "controls": n}
