@@ -9,6 +9,10 @@ them.
   pattern alignment, which couple ``block`` unknowns per vertex and change at every outer
   iteration, so a factorization would be redone each time: ~0.3 s for 5000 vertices against a
   few tens of sparse products).
+- :func:`solve_spd_two_level`: one right-hand side, conjugate gradients preconditioned by
+  block-Jacobi plus a coarse-level correction (the system restricted to a given coarse space,
+  factorized): for systems whose smooth modes are weakly held (a membrane energy over many
+  smoothness lengths), where block-Jacobi's iteration count grows with the domain.
 - :func:`solve_spd_columns`: several right-hand sides at once (the three coordinates of the
   surface fit of the shrink-wrap), Jacobi preconditioned conjugate gradients on the correction
   from the current iterate, to a loose per-column goal.
@@ -23,7 +27,7 @@ from collections.abc import Callable
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["factorize_spd", "solve_spd", "solve_spd_columns"]
+__all__ = ["factorize_spd", "solve_spd", "solve_spd_columns", "solve_spd_two_level"]
 
 
 def factorize_spd(a: sp.spmatrix) -> Callable[[np.ndarray], np.ndarray]:
@@ -185,3 +189,58 @@ def solve_spd_columns(a: sp.spmatrix, b: np.ndarray, x0: np.ndarray, *, rtol: fl
                          f"match (a (k, k), b and x0 (k, r))")
     x = _pcg_columns(a, b, x0, rtol, atol, maxiter)
     return factorize_spd(a)(b) if x is None else x
+
+
+def solve_spd_two_level(a: sp.spmatrix, b: np.ndarray, coarse: sp.spmatrix, *, block: int = 1,
+                        diag_blocks: np.ndarray | None = None, rtol: float = 1e-8,
+                        maxiter: int = 2000) -> np.ndarray:
+    """Solve ``a x = b`` (sparse SPD, one right-hand side) by conjugate gradients with a
+    two-level additive preconditioner: block-Jacobi plus the coarse correction
+    ``C (C^T a C)^-1 C^T`` for the coarse space spanned by the columns of ``coarse``.
+
+    Block-Jacobi damps the rough part of the error; the smooth part, which it reaches only a
+    little per iteration (so that its iteration count grows with the size of the domain in
+    units of the smoothness length), is solved on the coarse space directly. Falls back to
+    :func:`factorize_spd` when CG does not reach ``rtol``.
+
+    Parameters
+    ----------
+    a : (k, k) sparse matrix
+        Symmetric positive definite (any scipy format; BSR's products are fastest for a
+        block pattern), ``k = block * n``.
+    b : (k,) float64
+    coarse : (k, kc) sparse matrix
+        Prolongation from the coarse space (``kc`` a few percent of ``k``).
+    block : int
+        Size of the diagonal blocks of the Jacobi part.
+    diag_blocks : (n, block, block) float64, optional
+        The diagonal blocks of ``a`` when the caller has them.
+    rtol : float
+        Relative residual to reach.
+    maxiter : int
+
+    Returns
+    -------
+    (k,) float64
+    """
+    from scipy.sparse.linalg import LinearOperator, cg
+
+    b = np.asarray(b, dtype=np.float64).ravel()
+    if a.shape[0] % block or coarse.shape[0] != a.shape[0]:
+        raise ValueError(f"solve_spd_two_level: a {a.shape}, block {block} and coarse "
+                         f"{coarse.shape} do not match")
+    if not np.any(b):
+        return np.zeros_like(b)
+    acsr = a if diag_blocks is not None else sp.csr_matrix(a)
+    jac = _block_jacobi(acsr, block, diag_blocks)
+    c = sp.csr_matrix(coarse)
+    ct = c.T.tocsr()
+    a2 = (ct @ (a @ c)).tocsc()
+    a2 = a2 + sp.identity(a2.shape[0]) * (1e-12 * max(float(a2.diagonal().mean()), 1e-300))
+    solve2 = factorize_spd(a2)
+    m = LinearOperator(a.shape, dtype=np.float64,
+                       matvec=lambda r: jac.matvec(r) + c @ solve2(ct @ np.ravel(r)))
+    x, info = cg(a, b, rtol=rtol, atol=0.0, maxiter=maxiter, M=m)
+    if info == 0 and np.all(np.isfinite(x)):
+        return x
+    return factorize_spd(a)(b)

@@ -35,12 +35,16 @@ import scipy.sparse as sp
 from scipy import ndimage
 
 from .geometry import SurfaceLocator, cotangent_laplacian, face_normals, vertex_normals
-from .linsolve import solve_spd
+from .linsolve import solve_spd, solve_spd_two_level
 from .mesh import Mesh
 
 # relative residual of the Gauss-Newton step's solve: a step is a linearization anyway (a
 # large-moebius frame: 2.5 -> 2.1 s, vertices within 4e-5 µm of a solve to 1e-8)
 _RTOL = 1e-4
+
+# the same on the control points: their few unknowns each carry many samples, and a looser
+# step converges within the Gauss-Newton rounds (the same errors on the 5k and 20k spheres)
+_RTOL_CONTROLS = 1e-3
 
 __all__ = ["align_to_pattern", "carry_alignment", "pattern_mismatch"]
 
@@ -311,9 +315,11 @@ def _interleave(n: int, k: int) -> sp.csr_matrix:
                          shape=(n * k, n * k))
 
 
-def _control_points(x: np.ndarray, spacing: float, k: int = 6) -> sp.csr_matrix:
+def _control_points(x: np.ndarray, spacing: float, k: int = 6
+                    ) -> tuple[sp.csr_matrix, np.ndarray]:
     """Control points about ``spacing`` µm apart on a surface given by its vertices ``x``
-    (n, 3), and the (n, m) interpolation of values at them to the vertices.
+    (n, 3): the (n, m) interpolation of values at them to the vertices, and their
+    positions (m, 3).
 
     The controls are the vertices nearest the centroid of the vertices in each cube of side
     ``spacing`` (one per occupied cube: their number follows the area, not the vertex count).
@@ -345,7 +351,8 @@ def _control_points(x: np.ndarray, spacing: float, k: int = 6) -> sp.csr_matrix:
     r = dist[:, -1:] * 1.05 + 1e-9 * spacing
     w = np.clip(1.0 - (dist / r) ** 2, 0.0, None) ** 2
     w /= w.sum(axis=1, keepdims=True)
-    return sp.csr_matrix((w.ravel(), (np.repeat(np.arange(n), kk), idx.ravel())), shape=(n, m))
+    return (sp.csr_matrix((w.ravel(), (np.repeat(np.arange(n), kk), idx.ravel())),
+                          shape=(n, m)), ctrl)
 
 
 def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, cur_inv,
@@ -363,11 +370,14 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
     Bs = _SAMPLES_ON_CONTROLS(faces, n)
     BsT = Bs.T.tocsr()
     B2T = Bs.power(2).T.tocsr()  # weights of the per-vertex system's diagonal
-    Pr = _control_points(x0, spacing)
+    Pr, ctrl = _control_points(x0, spacing)
     m = Pr.shape[1]
     PrT = Pr.T.tocsr()
     local = intensity_smoothness is not None
     kc = 3 + 2 * n_ch if local else 3
+    # the coarse level of the solve's preconditioner: controls 6x further apart
+    Pr2, _ = _control_points(ctrl, 6.0 * spacing, k=4)
+    coarse = sp.kron(Pr2, sp.identity(kc), format="csr") if Pr2.shape[1] < m else None
     J = _sample(ref_ch, ref_inv, ref_org, Bs @ np.asarray(reference.vertices, dtype=np.float64))
     gain, off, scale = _intensity_match(J, _sample(cur_ch, cur_inv, cur_org, Bs @ x0))
     lap = -cotangent_laplacian(x0, faces)
@@ -382,27 +392,26 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
     pat.sort_indices()
     key = np.repeat(np.arange(m, dtype=np.int64), np.diff(pat.indptr)) * m + pat.indices
     npat = len(key)
+    # M^T row by row (a vertex: every pair of its controls), looked up in the pattern by a
+    # binary search within each row of the pattern (scipy's CSR element lookup)
     prc = Pr.tocsr()
-    kv = np.diff(prc.indptr)
-    vv = np.repeat(np.arange(n), kv)
-    # every pair of controls of one vertex
-    start = prc.indptr[:-1]
-    ii = [], []
-    for a in range(int(kv.max())):
-        for b in range(int(kv.max())):
-            sel = (kv > a) & (kv > b)
-            ii[0].append(start[sel] + a)
-            ii[1].append(start[sel] + b)
-    ea, eb = np.concatenate(ii[0]), np.concatenate(ii[1])
-    M = sp.csr_matrix((prc.data[ea] * prc.data[eb],
-                       (np.searchsorted(key, prc.indices[ea] * m + prc.indices[eb]), vv[ea])),
-                      shape=(npat, n))
+    kk = int(np.diff(prc.indptr).max())
+    if np.any(np.diff(prc.indptr) != kk):  # pragma: no cover - k controls per vertex
+        raise AssertionError("control interpolation with a varying support")
+    ci = prc.indices.reshape(n, kk)
+    cw = prc.data.reshape(n, kk)
+    c1 = np.repeat(ci, kk, axis=1).ravel()
+    c2 = np.tile(ci, (1, kk)).ravel()
+    where = pat.copy()
+    where.data = np.arange(1, npat + 1, dtype=np.float64)
+    pos = np.asarray(where[c1, c2]).ravel().astype(np.int64) - 1
+    M = sp.csc_matrix(((cw[:, :, None] * cw[:, None, :]).ravel(), pos,
+                       np.arange(0, n * kk * kk + 1, kk * kk)), shape=(npat, n))
 
     def on_pattern(a: sp.csr_matrix) -> np.ndarray:
         a = a.tocoo()
-        out = np.zeros(npat)
-        np.add.at(out, np.searchsorted(key, a.row.astype(np.int64) * m + a.col), a.data)
-        return out
+        return np.bincount(np.searchsorted(key, a.row.astype(np.int64) * m + a.col),
+                           a.data, minlength=npat)
 
     plp_v, pp_v = on_pattern(PLP), on_pattern(PP)
     diag_p = np.searchsorted(key, np.arange(m, dtype=np.int64) * (m + 1))
@@ -441,25 +450,27 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
         if local:
             gv = (gain / scale) * vals * ok
             okf = ok.astype(np.float64)
-        V = np.zeros((npat, kc, kc))
+        # the upper triangle's weights per sample, lumped and Galerkin-multiplied in one pass
+        pairs, wts = [], []
         for i in range(3):
             for j in range(i, 3):
-                V[:, i, j] = M @ (BsT @ (q[i] * q[j]).sum(axis=0))
+                pairs.append((i, j))
+                wts.append((q[i] * q[j]).sum(axis=0))
+        grads_w = [(q[d] * r).sum(axis=0) for d in range(3)]
         if local:
             for c in range(n_ch):
                 gi, oi = 3 + 2 * c, 4 + 2 * c
                 for i in range(3):
-                    V[:, i, gi] = M @ (BsT @ (q[i][c] * gv[c]))
-                    V[:, i, oi] = M @ (BsT @ (q[i][c] * okf[c]))
-                V[:, gi, gi] = M @ (BsT @ gv[c] ** 2)
-                V[:, gi, oi] = M @ (BsT @ (gv[c] * okf[c]))
-                V[:, oi, oi] = M @ (BsT @ okf[c])
-        iu, ju = np.triu_indices(kc, 1)
-        V[:, ju, iu] = V[:, iu, ju]  # the data term's blocks are symmetric
-        grad_parts = [PrT @ (BsT @ (q[d] * r).sum(axis=0)) for d in range(3)]
-        if local:
-            for c in range(n_ch):
-                grad_parts += [PrT @ (BsT @ (gv[c] * r[c])), PrT @ (BsT @ (okf[c] * r[c]))]
+                    pairs += [(i, gi), (i, oi)]
+                    wts += [q[i][c] * gv[c], q[i][c] * okf[c]]
+                pairs += [(gi, gi), (gi, oi), (oi, oi)]
+                wts += [gv[c] ** 2, gv[c] * okf[c], okf[c]]
+                grads_w += [gv[c] * r[c], okf[c] * r[c]]
+        pi, pj = np.array(pairs).T
+        V = np.zeros((npat, kc, kc))
+        V[:, pi, pj] = M @ (BsT @ np.stack(wts, axis=1))
+        V[:, pj, pi] = V[:, pi, pj]  # the data term's blocks are symmetric
+        grad_c = PrT @ (BsT @ np.stack(grads_w, axis=1))  # (m, kc)
         # the per-vertex weights of the full system: mean data weight per tangential unknown
         tan_scale = max(float((B2T @ (gt ** 2).sum(axis=(0, 2))).sum() / (2 * n)), 1e-12)
         lam = tan_scale * (float(smoothness) / h) ** 2 / lap_mean
@@ -479,11 +490,16 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
                     V[:, j, j] += lam_i * plp_v + (anchor * sc) * pp_v
                     rhs_r.append(PrT @ (lam_i * (lap @ field) + (anchor * sc) * field))
         # control-major unknowns: (control, kc)
-        rhs = -(np.stack(grad_parts, axis=1) + np.stack(rhs_r, axis=1)).ravel()
-        A = sp.bsr_matrix((V, pat.indices, pat.indptr), shape=(kc * m, kc * m)).tocsr()
+        rhs = -(grad_c + np.stack(rhs_r, axis=1)).ravel()
+        A = sp.bsr_matrix((V, pat.indices, pat.indptr), shape=(kc * m, kc * m))
         dblk = V[diag_p]
         with _one_blas_thread():
-            sol = solve_spd(A, rhs, block=kc, rtol=_RTOL, diag_blocks=dblk)
+            if coarse is None:
+                sol = solve_spd(A.tocsr(), rhs, block=kc, rtol=_RTOL_CONTROLS,
+                                diag_blocks=dblk)
+            else:
+                sol = solve_spd_two_level(A.tocsr(), rhs, coarse, block=kc, diag_blocks=dblk,
+                                          rtol=_RTOL_CONTROLS)
         sol = sol.reshape(m, kc).T.ravel()  # block order
         u = Pr @ sol[:3 * m].reshape(3, m).T  # (n, 3)
         step = u - np.einsum("ij,ij->i", u, nv)[:, None] * nv
