@@ -83,3 +83,20 @@ def test_solve_spd_columns_checks_shapes():
     a, b = _system(1)
     with pytest.raises(ValueError, match="do not match"):
         solve_spd_columns(a, b, b)  # b must be (k, r)
+
+
+@pytest.mark.parametrize("block", [1, 3])
+def test_solve_spd_two_level_matches_a_direct_solve(block):
+    from tissuecarto.linsolve import solve_spd_two_level
+    from tissuecarto.stabilize import _control_points
+
+    a, b = _system(block)
+    exact = spsolve(a.tocsc(), b)
+    x = np.asarray(icosphere(3).vertices, dtype=np.float64)
+    pr, _ = _control_points(x, 0.5)
+    coarse = sp.kron(pr, sp.identity(block), format="csr")
+    assert coarse.shape[1] < a.shape[0] / 4
+    sol = solve_spd_two_level(a, b, coarse, block=block, rtol=1e-10)
+    assert np.abs(sol - exact).max() <= 1e-7 * np.abs(exact).max()
+    with pytest.raises(ValueError, match="do not match"):
+        solve_spd_two_level(a, b, coarse[:-1], block=block)

@@ -108,3 +108,50 @@ def test_pattern_mismatch_ranks_wraps_by_how_well_the_images_agree(turning_spher
     still = key.with_vertices(mv.positions(mat, 0))  # ~0.9 µm behind the turning material
     good, bad = (pattern_mismatch(m, vols[1], key, vols[0]) for m in (truth, still))
     assert good < 0.5 * bad  # measured 0.086 vs 0.355
+
+
+def test_align_on_control_points_matches_the_per_vertex_solve(turning_sphere):
+    # the fields solved on control points 6 µm apart (a Galerkin reduction, samples at the
+    # vertices and face centroids; 337 controls for 1292 vertices) against the per-vertex
+    # solve: both recover the turn (measured median / max error 0.078 / 0.18 µm on the
+    # controls, 0.081 / 0.19 µm per vertex)
+    mv = turning_sphere
+    key = mv.meshes[0]
+    mat = mv.material_points(key.vertices, 0)
+    truth = mv.positions(mat, 1)
+    vols = [Volume(v, tuple(mv.voxel_size)) for v in mv.volumes]
+    start = key.with_vertices(mv.positions(mat, 0))
+    target = mv.reference_mesh(1)
+    fine, rep_f = align_to_pattern(start, vols[1], key, vols[0], target, control_spacing=0)
+    coarse, rep_c = align_to_pattern(start, vols[1], key, vols[0], target,
+                                     control_spacing=6.0)
+    assert rep_f["controls"] == key.n_vertices
+    assert rep_c["controls"] < key.n_vertices / 3
+    err_f = np.linalg.norm(fine.vertices - truth, axis=1)
+    err_c = np.linalg.norm(coarse.vertices - truth, axis=1)
+    assert np.median(err_c) < 0.1
+    assert err_c.max() < 0.25
+    assert np.median(err_c) < 1.2 * np.median(err_f)
+    assert np.median(np.linalg.norm(fine.vertices - coarse.vertices, axis=1)) < 0.1
+    with pytest.raises(ValueError, match="control_spacing"):
+        align_to_pattern(start, vols[1], key, vols[0], target, control_spacing=-1.0)
+
+
+def test_control_points_follow_the_area_not_the_vertex_count():
+    from tissuecarto.stabilize import _control_points
+    from tissuecarto.synthetic import icosphere
+
+    counts = []
+    for sub in (3, 5):
+        x = np.asarray(icosphere(50.0, sub).vertices, dtype=np.float64)
+        pr, ctrl = _control_points(x, 8.0)
+        counts.append(pr.shape[1])
+        assert pr.shape == (len(x), len(ctrl))
+        # a partition of unity: constants are interpolated exactly
+        assert np.allclose(np.asarray(pr.sum(axis=1)).ravel(), 1.0)
+        # each vertex leans on controls near it
+        rows = pr.tocoo()
+        d = np.linalg.norm(x[rows.row] - ctrl[rows.col], axis=1)
+        assert d[rows.data > 0].max() < 2.5 * 8.0
+    # 16x the vertices, about the same controls
+    assert 0.7 < counts[1] / counts[0] < 1.4
