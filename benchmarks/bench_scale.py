@@ -59,28 +59,38 @@ def _children_rss_mb() -> float:
 
 
 # ----------------------------------------------------------------------------- one point each
-def point_frames(n_frames: int, workers: int, tmp: Path) -> dict:
+def point_frames(n_frames: int, workers: int, tmp: Path, n_vertices: int = 2000,
+                 grid: int = 256) -> dict:
     from tissuecarto.config import load_config
     from tissuecarto.movie import run_movie
     from tissuecarto.synthetic import synthetic_movie, write_synthetic_movie
 
     t0 = time.perf_counter()
     mv = synthetic_movie(shape="egg", deformation="moderate", n_frames=n_frames,
-                         n_vertices=2000, channels=("spots",), seed=0)
-    toml = write_synthetic_movie(tmp / "movie", movie=mv, regime="shrinkwrap", grid=256)
+                         n_vertices=n_vertices, channels=("spots",), seed=0)
+    toml = write_synthetic_movie(tmp / "movie", movie=mv, regime="shrinkwrap", grid=grid)
     del mv
     gen = time.perf_counter() - t0
     cfg = load_config(toml)
+    marks: list[float] = []
+
+    def mark(_msg, marks=marks):
+        marks.append(time.perf_counter())
+
     t0 = time.perf_counter()
-    res = run_movie(cfg, workers=workers, progress=False, report=True)
+    res = run_movie(cfg, workers=workers, progress=False, report=True, log=mark)
     total = time.perf_counter() - t0
+    # assembling (movie.tif / OME-Zarr / report) runs after the last per-frame log line:
+    # timed around the public run_movie from its log, not inside movie.py
+    assemble = total - ((marks[-1] - t0) if marks else total)
     wrap = float(sum(f["timings"]["wrap"] or 0 for f in res.frames))
     proj = float(sum(f["timings"]["project"] or 0 for f in res.frames))
     # per-frame timings are the workers' own seconds: with several workers they add up to
     # more than the wall time, so the rest is taken against their share
     rest = max(total - (wrap + proj) / max(workers, 1), 0.0)
     return {"frames": n_frames, "workers": workers, "generate_s": gen, "total_s": total,
-            "wrap_s": wrap, "project_s": proj, "rest_s": rest}
+            "wrap_s": wrap, "project_s": proj, "rest_s": rest, "assemble_s": assemble,
+            "vertices": n_vertices, "grid": grid}
 
 
 def _shell_chunk(shape, box) -> np.ndarray:
@@ -192,16 +202,23 @@ def point_vertices(n: int) -> dict:
         t_wrap = time.perf_counter() - t0
         mat = mv.material_points(key.vertices, 0)
         start = key.with_vertices(mv.positions(mat, 0))
+        from tissuecarto.geometry import SurfaceLocator
+
         t0 = time.perf_counter()
-        _, rep = align_to_pattern(start, vols[1], key, vols[0], target)
-        t_align = time.perf_counter() - t0
+        loc = SurfaceLocator(target.vertices, target.faces)  # the movie builds it for the wrap
+        t_loc = time.perf_counter() - t0
+        t0, c0 = time.perf_counter(), time.process_time()
+        _, rep = align_to_pattern(start, vols[1], key, vols[0], target, locator=loc)
+        t_align, c_align = time.perf_counter() - t0, time.process_time() - c0
         uvm = cylindrical_uv(wrapped)
         t0 = time.perf_counter()
         project(uvm, vols[1], offsets=(-2, -1, 0, 1, 2), grid=512)
         t_proj = time.perf_counter() - t0
     return {"vertices": key.n_vertices, "radius_um": radius, "volume_shape": list(
         mv.volumes[0].shape), "generate_s": gen, "wrap_s": t_wrap, "align_s": t_align,
-        "project_s": t_proj, "align_samples": rep["samples"]}
+        "project_s": t_proj, "align_samples": rep["samples"], "align_cpu_s": c_align,
+        "align_locator_s": t_loc, "align_controls": rep.get("controls"),
+        "target_vertices": target.n_vertices}
 
 
 def point_grid(grid: int, layers: int) -> dict:
@@ -309,7 +326,8 @@ def _point_main(argv: list[str]) -> int:
     warnings.simplefilter("ignore")
     kind = argv[0]
     if kind == "frames":
-        res = point_frames(int(argv[1]), int(argv[2]), Path(argv[3]))
+        res = point_frames(int(argv[1]), int(argv[2]), Path(argv[3]),
+                           *(int(a) for a in argv[4:6]))
     elif kind == "volume":
         res = point_volume(Path(argv[1]), tuple(int(s) for s in argv[2].split(",")))
     elif kind == "vertices":
@@ -339,13 +357,16 @@ def plot(results: dict, out: Path) -> None:
     ax, axm = axes[0, 0], axes[1, 0]
     if fr:
         n = [r["frames"] for r in fr]
-        for key, lab in (("wrap_s", "wrap"), ("project_s", "project"),
-                         ("rest_s", "assemble + rest")):
-            ax.plot(n, [r[key] / r["frames"] for r in fr], "o-", label=lab)
+        for key, lab in (("wrap_s", "wrap + align (worker s)"),
+                         ("project_s", "project (worker s)"), ("assemble_s", "assemble"),
+                         ("total_s", "total (wall)")):
+            if all(key in r for r in fr):
+                ax.plot(n, [r[key] / r["frames"] for r in fr], "o-", label=lab)
         axm.plot(n, [r["peak_rss_mb"] for r in fr], "o-", label="main process")
         if any(r["children_peak_rss_mb"] > 0 for r in fr):
             axm.plot(n, [r["children_peak_rss_mb"] for r in fr], "s--", label="largest worker")
     ax.set(title="movie: s per frame vs frames", xlabel="frames", ylabel="s / frame")
+    ax.legend(fontsize=7)
     axm.set(title="movie: peak RSS vs frames", xlabel="frames", ylabel="MB")
     # volume
     vo = results.get("volume", [])
@@ -418,6 +439,9 @@ def main(argv=None) -> int:
                          "workers against --workers 1 on the first --frames count)")
     ap.add_argument("--frames", default=None, help="e.g. 10,50,100")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--frame-vertices", type=int, default=2000,
+                    help="mesh size of the frames sweep")
+    ap.add_argument("--frame-grid", type=int, default=256, help="grid of the frames sweep")
     ap.add_argument("--volumes", default=None, help=f"from {','.join(VOLUME_SIZES)}")
     ap.add_argument("--formats", default="zarr,tif")
     ap.add_argument("--vertices", default=None, help="e.g. 5000,20000,100000")
@@ -446,16 +470,27 @@ def main(argv=None) -> int:
             for n in frames:
                 d = tmp / f"frames{n}"
                 d.mkdir()
-                r = _run_point(["frames", str(n), str(args.workers), str(d)], args.timeout)
+                r = _run_point(["frames", str(n), str(args.workers), str(d),
+                                str(args.frame_vertices), str(args.frame_grid)], args.timeout)
                 shutil.rmtree(d, ignore_errors=True)
                 if r:
                     results["frames"].append(r)
                     _save(results)
                     print(f"frames {n} (workers {r['workers']}): per frame wrap "
                           f"{r['wrap_s'] / n:.3f} s, project {r['project_s'] / n:.3f} s, rest "
-                          f"{r['rest_s'] / n:.3f} s; total {r['total_s']:.1f} s, peak RSS "
+                          f"{r['rest_s'] / n:.3f} s; assemble {r['assemble_s']:.2f} s; total "
+                          f"{r['total_s']:.1f} s, peak RSS "
                           f"{r['peak_rss_mb']:.0f} MB, workers' peak "
                           f"{r['children_peak_rss_mb']:.0f} MB (load {r['load']})", flush=True)
+        if len(results.get("frames", [])) >= 2:
+            fr = results["frames"]
+            nn = np.array([r["frames"] for r in fr], float)
+            tt = np.array([r["total_s"] for r in fr])
+            b, a = np.polyfit(nn, tt, 1)
+            seg = np.diff(tt) / np.diff(nn)
+            print(f"frames fit: total = {a:.1f} s + {b:.3f} s x frames (fixed start-up "
+                  f"excluded); slopes between points {', '.join(f'{v:.3f}' for v in seg)} "
+                  f"s/frame; last / first {seg[-1] / seg[0]:.2f}", flush=True)
         if "grid" in axes:
             for g in grids:
                 for L in layers:
@@ -474,7 +509,9 @@ def main(argv=None) -> int:
                     results["vertices"].append(r)
                     _save(results)
                     print(f"vertices {r['vertices']}: wrap {r['wrap_s']:.2f} s, align "
-                          f"{r['align_s']:.2f} s, project {r['project_s']:.2f} s, peak RSS "
+                          f"{r['align_s']:.2f} s ({r['align_cpu_s']:.2f} s CPU, "
+                          f"{r['align_controls']} controls; target's locator "
+                          f"{r['align_locator_s']:.2f} s), project {r['project_s']:.2f} s, peak RSS "
                           f"{r['peak_rss_mb']:.0f} MB, volume {r['volume_shape']} (load "
                           f"{r['load']})", flush=True)
         if "volume" in axes:
