@@ -362,11 +362,11 @@ def plot(results: dict, out: Path) -> None:
                          ("total_s", "total (wall)")):
             if all(key in r for r in fr):
                 ax.plot(n, [r[key] / r["frames"] for r in fr], "o-", label=lab)
+        ax.legend(fontsize=7)
         axm.plot(n, [r["peak_rss_mb"] for r in fr], "o-", label="main process")
         if any(r["children_peak_rss_mb"] > 0 for r in fr):
             axm.plot(n, [r["children_peak_rss_mb"] for r in fr], "s--", label="largest worker")
     ax.set(title="movie: s per frame vs frames", xlabel="frames", ylabel="s / frame")
-    ax.legend(fontsize=7)
     axm.set(title="movie: peak RSS vs frames", xlabel="frames", ylabel="MB")
     # volume
     vo = results.get("volume", [])
