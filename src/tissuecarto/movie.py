@@ -413,8 +413,10 @@ def assemble(state: MovieState, say: Callable[[str], None] = lambda s: None) -> 
     if state.force or state.files.movie_hash() != movie_hash:
         say("writing movie.tif and movie.ome.zarr")
         stack = np.stack([state.files.read_projection(t) for t in cfg.times])  # T, Z, C, Y, X
-        state.files.write_movie(stack, offsets=cfg.offsets, pixel_size_um=state.files.projection_pixel_size(cfg.times),
-                                frame_interval=cfg.interval, dtype=cfg.dtype, hash=movie_hash)
+        state.files.write_movie(
+            stack, offsets=cfg.offsets,
+            pixel_size_um=state.files.projection_pixel_size(cfg.times),
+            frame_interval=cfg.interval, dtype=cfg.dtype, hash=movie_hash)
     return state
 
 
