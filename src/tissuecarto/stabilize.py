@@ -504,15 +504,10 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
         u = Pr @ sol[:3 * m].reshape(3, m).T  # (n, 3)
         step = u - np.einsum("ij,ij->i", u, nv)[:, None] * nv
         dfield = (Pr @ sol[3 * m:].reshape(-1, m).T).T.reshape(-1, 2, n) if local else None
-        frac = 1.0
-        for _half in range(4):  # no triangle may turn over
-            _, _, xn, _ = loc.query(x + frac * step)
-            if (np.einsum("ij,ij->i", face_normals(xn, faces), fn0) > 0).all():
-                break
-            frac *= 0.5
-        else:
+        taken = _step_without_flips(loc, x, step, faces, fn0)
+        if taken is None:
             break
-        x = xn
+        x, frac = taken
         if local:
             lg += frac * dfield[:, 0]
             lo += frac * dfield[:, 1]
@@ -520,6 +515,26 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
     if res_start is not None:
         res_end = float(np.sqrt(np.nanmean(r ** 2)))
     return x, lg, lo, res_start, res_end, used, m
+
+
+def _step_without_flips(loc, x: np.ndarray, step: np.ndarray, faces: np.ndarray,
+                        fn0: np.ndarray, halvings: int = 4) -> tuple[np.ndarray, float] | None:
+    """Take ``step`` (n, 3) µm from ``x`` onto the target (``loc``), halved until no
+    triangle turns over against the face normals ``fn0`` (at most ``halvings`` tries).
+
+    Returns
+    -------
+    (x_new, fraction) or None
+        The moved vertices on the target and the fraction of the step taken; None if every
+        try turned a triangle over.
+    """
+    frac = 1.0
+    for _ in range(halvings):
+        _, _, xn, _ = loc.query(x + frac * step)
+        if (np.einsum("ij,ij->i", face_normals(xn, faces), fn0) > 0).all():
+            return xn, frac
+        frac *= 0.5
+    return None
 
 
 def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, target: Mesh,
@@ -708,15 +723,10 @@ def align_to_pattern(mesh: Mesh, volume, reference: Mesh, reference_volume, targ
         step_all = P.T @ sol
         step = (Tm @ step_all[:2 * n]).reshape(n, 3)
         dfield = step_all[2 * n:].reshape(-1, 2, n) if local else None
-        frac = 1.0
-        for _half in range(4):  # no triangle may turn over
-            _, _, xn, _ = loc.query(x + frac * step)
-            if (np.einsum("ij,ij->i", face_normals(xn, faces), fn0) > 0).all():
-                break
-            frac *= 0.5
-        else:
+        taken = _step_without_flips(loc, x, step, faces, fn0)
+        if taken is None:
             break
-        x = xn
+        x, frac = taken
         if local:
             lg += frac * dfield[:, 0]
             lo += frac * dfield[:, 1]
