@@ -40,10 +40,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import sys
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,7 @@ import numpy as np
 from .config import MovieConfig, load_config
 from .errors import ConfigError
 from .io import read_mesh
+from .io.mesh_files import MeshFiles
 from .io.runfolder import RunFolder
 from .mesh import Mesh
 from .regimes import FrameWrap, VolumeSource, jsonable, plan_frames
@@ -125,34 +127,33 @@ class Preflight:
 
     frames: list[FramePlan]
     keyframes: dict[int, Mesh]
-    meshes: dict[int, Mesh]
+    meshes: Mapping[int, Mesh]  # a MeshFiles: read from their files when asked for
     defects: dict[str, list[str]] = field(default_factory=dict)
 
 
-def mesh_defects(meshes: dict[int, Mesh], keyframes: dict[int, Mesh],
-                 sources: dict[int, tuple[int, int | None]]) -> dict[str, list[str]]:
-    """Each input mesh's defects (:func:`tissuecarto.hygiene.diagnose_mesh`; a frame's
-    winding against its keyframe's)."""
+def keyframe_defects(keyframes: dict[int, Mesh]) -> dict[str, list[str]]:
+    """Each keyframe's defects (:func:`tissuecarto.hygiene.diagnose_mesh`)."""
     from .hygiene import diagnose_mesh
 
-    out = {}
-    for k, m in keyframes.items():
-        if p := diagnose_mesh(m).problems():
-            out[f"keyframe t={k}"] = p
-    for t, m in meshes.items():
-        if p := diagnose_mesh(m, reference=keyframes[sources[t][0]]).problems():
-            out[f"frame t={t}"] = p
-    return out
+    return {f"keyframe t={k}": p for k, m in keyframes.items()
+            if (p := diagnose_mesh(m).problems())}
 
 
-def _read_inputs(cfg: MovieConfig) -> tuple[dict[int, Mesh], dict[int, Mesh]]:
-    """Every frame's mesh and every keyframe (ConfigError naming a missing file or a keyframe
-    without a UV map)."""
-    meshes: dict[int, Mesh] = {}
+def frame_defects(mesh: Mesh, keyframe: Mesh) -> list[str]:
+    """A frame's mesh defects (:func:`tissuecarto.hygiene.diagnose_mesh`; its winding against
+    its keyframe's)."""
+    from .hygiene import diagnose_mesh
+
+    return diagnose_mesh(mesh, reference=keyframe).problems()
+
+
+def _read_inputs(cfg: MovieConfig) -> tuple[MeshFiles, dict[int, Mesh]]:
+    """Every frame's mesh file (read when asked for) and every keyframe (ConfigError naming
+    a missing file or a keyframe without a UV map)."""
     for t, p in zip(cfg.times, cfg.meshes):
         if not p.exists():
             raise ConfigError(f"frames mesh of t={t}: no such file: {p}")
-        meshes[t] = read_mesh(p)
+    meshes = MeshFiles(dict(zip(cfg.times, cfg.meshes)))
     keyframes: dict[int, Mesh] = {}
     for k in cfg.keyframes:
         if not k.mesh.exists():
@@ -184,11 +185,11 @@ def _check_overlap(t: int, what: str, m: Mesh, mp: Path, ip: Path, vol) -> None:
 def preflight(cfg: MovieConfig) -> Preflight:
     """Check everything that can be checked before work starts; raise one clear error.
 
-    Reads every mesh and keyframe, opens every volume lazily (shape, voxel size, channels), and
-    checks that keyframes carry a UV map, that each mesh overlaps its volume (its bounding box
-    in µm against the volume's extent) and that the requested channels exist. Lists the
-    defects of every mesh (unused or duplicate vertices, winding opposite to the keyframe's,
-    ...: :func:`mesh_defects`); the engine handles them.
+    Reads every mesh (one at a time: none is kept) and keyframe, opens every volume lazily
+    (shape, voxel size, channels), and checks that keyframes carry a UV map, that each mesh
+    overlaps its volume (its bounding box in µm against the volume's extent) and that the
+    requested channels exist. Lists the defects of every mesh (unused or duplicate vertices,
+    winding opposite to the keyframe's, ...: :func:`frame_defects`); the engine handles them.
     """
     from .io.volumes import read_volume
 
@@ -196,9 +197,14 @@ def preflight(cfg: MovieConfig) -> Preflight:
     regimes = {t: cfg.regime_of(t) for t in cfg.times}
     sources = plan_frames(cfg.times, list(keyframes), regimes, cfg.direction)
     frames = []
+    defects = keyframe_defects(keyframes)
     for t, mp, ip in zip(cfg.times, cfg.meshes, cfg.images):
         vol = read_volume(ip, axes=cfg.axes, voxel_size=cfg.voxel_size)
-        _check_overlap(t, "mesh", meshes[t], mp, ip, vol)
+        mesh = meshes[t]
+        _check_overlap(t, "mesh", mesh, mp, ip, vol)
+        if p := frame_defects(mesh, keyframes[sources[t][0]]):
+            defects[f"frame t={t}"] = p
+        del mesh
         if t in keyframes:
             _check_overlap(t, "keyframe", keyframes[t], mp, ip, vol)
         bad = [c for c in cfg.channels if c >= vol.n_channels]
@@ -208,7 +214,9 @@ def preflight(cfg: MovieConfig) -> Preflight:
         k, src = sources[t]
         frames.append(FramePlan(t, mp, ip, k, src, regimes[t], tuple(vol.voxel_size),
                                 vol.n_channels))
-    return Preflight(frames, keyframes, meshes, mesh_defects(meshes, keyframes, sources))
+    # keyframes first, then the frames in time order (as report.json lists them)
+    order = [f"keyframe t={k}" for k in keyframes] + [f"frame t={t}" for t in cfg.times]
+    return Preflight(frames, keyframes, meshes, {k: defects[k] for k in order if k in defects})
 
 
 # ------------------------------------------------------------------------------------ state
@@ -234,14 +242,21 @@ class MovieState:
     done: dict[str, list[int]] = field(default_factory=lambda: {"wrap": [], "project": []})
     skipped: dict[str, list[int]] = field(default_factory=lambda: {"wrap": [], "project": []})
     t_start: float = field(default_factory=time.perf_counter)
+    spill: Path | None = None                # where the wrap stages keep meshes (temporary)
 
     @property
     def frames(self) -> dict[int, FramePlan]:
         return {f.t: f for f in self.pre.frames}
 
     @property
-    def wraps(self) -> dict[int, tuple[Mesh, dict]]:
+    def wraps(self) -> Mapping[int, tuple[Mesh, dict]]:
         return self.engine.result if self.engine is not None else {}
+
+    def close(self) -> None:
+        """Remove the wrap stages' temporary folder (every wrap is in the run folder)."""
+        if self.spill is not None:
+            shutil.rmtree(self.spill, ignore_errors=True)
+            self.spill = None
 
 
 def _image_identity(path: Path) -> dict:
@@ -313,19 +328,19 @@ def wrap(state: MovieState) -> MovieState:
     start from their keyframe (independent, on ``state.executor``)."""
     from .regimes import FrameRun
 
-    done = {}
+    done: dict[int, dict] = {}  # time index -> report of the wraps that are up to date
     pos = {t: i for i, t in enumerate(state.cfg.times)}
     # walking away from the keyframes: a Moebius frame that followed its neighbour's wrap
     # (an ambiguous rotational alignment) is up to date only with that neighbour's wrap
     for t in sorted(state.cfg.times,
                     key=lambda t: abs(pos[t] - pos[state.frames[t].keyframe])):
         if not state.force and state.files.wrap_hash(t) == state.wrap_hash[t]:
-            mesh, rep = state.files.read_wrap(t)
+            rep = state.files.read_wrap(t)[1]
             n = rep.get("rotation_neighbour") if rep.get("rotation_choice") else None
             if n is not None and (n not in done or rep.get("rotation_neighbour_hash")
                                   != state.wrap_hash.get(n)):
                 continue
-            done[t] = (mesh, rep)
+            done[t] = rep
             state.skipped["wrap"].append(t)
     state.skipped["wrap"].sort()
 
@@ -341,9 +356,14 @@ def wrap(state: MovieState) -> MovieState:
         if state.bar is not None:
             state.bar.update(1)
 
+    import tempfile
+
+    if state.spill is None:  # on the run folder's disk: meshes can be large
+        state.spill = Path(tempfile.mkdtemp(prefix=".wraps-", dir=state.files.path))
     state.engine = FrameRun([f.wrap_plan() for f in state.pre.frames], state.pre.meshes,
                             state.pre.keyframes, state.cfg.options, times=state.cfg.times,
-                            volumes=state.volumes, done=done, on_wrapped=save)
+                            volumes=state.volumes, done=state.files.wraps(done),
+                            on_wrapped=save, spill=state.spill)
     state.bar = _bar(state, len(state.engine.todo), "wrap")
     state.engine.independent(state.executor)
     return state
@@ -389,8 +409,14 @@ def project(state: MovieState) -> MovieState:
             state.proj_seconds[t] = files.projection_seconds(t)
         else:
             todo.append(t)
-    tasks = [(state.wraps[t][0], str(state.frames[t].image_path), cfg.voxel_size, cfg.axes,
-              params, limits) for t in todo]
+    from .parallel import LazyTasks
+
+    def task(i: int) -> tuple:  # built when a worker takes it: one mesh in memory at a time
+        t = todo[i]
+        return (state.wraps.mesh(t), str(state.frames[t].image_path), cfg.voxel_size,
+                cfg.axes, params, limits)
+
+    tasks = LazyTasks(len(todo), task)
     bar = _bar(state, len(todo), "project")
     for i, (proj, secs, caught) in state.executor.run(project_frame_task, tasks):
         t = todo[i]
@@ -412,9 +438,9 @@ def assemble(state: MovieState, say: Callable[[str], None] = lambda s: None) -> 
     movie_hash = _hash([state.proj_hash[t] for t in cfg.times])
     if state.force or state.files.movie_hash() != movie_hash:
         say("writing movie.tif and movie.ome.zarr")
-        stack = np.stack([state.files.read_projection(t) for t in cfg.times])  # T, Z, C, Y, X
+        frames = state.files.projections(cfg.times)  # read one at a time as they are written
         state.files.write_movie(
-            stack, offsets=cfg.offsets,
+            frames, offsets=cfg.offsets,
             pixel_size_um=state.files.projection_pixel_size(cfg.times),
             frame_interval=cfg.interval, dtype=cfg.dtype, hash=movie_hash)
     return state
@@ -437,13 +463,13 @@ def report(state: MovieState, *, write: bool = True) -> MovieRun:
     report.json / report.html / plots when ``write``."""
     entries = []
     for t in state.cfg.times:
-        rep = dict(state.wraps[t][1])
+        rep = dict(state.wraps.report(t))
         rep["t"] = t
         rep["warnings"] = list(rep.get("warnings") or []) + state.proj_warnings.get(t, [])
         rep["timings"] = {"wrap": rep.pop("seconds", None),
                           "project": state.proj_seconds.get(t)}
         entries.append(rep)
-    res = MovieRun(state.files.path, entries, {t: m for t, (m, _) in state.wraps.items()},
+    res = MovieRun(state.files.path, entries, state.files.wrapped_meshes(state.cfg.times),
                    state.done, state.skipped, time.perf_counter() - state.t_start,
                    gather_warnings(entries))
     if write:
@@ -465,8 +491,8 @@ class MovieRun:
     frames : list of dict
         The per-frame report entries (as in report.json): ``steps`` that ran, ``skipped``
         ones (step -> reason), ``warnings`` raised while wrapping it.
-    wrapped : dict
-        Time index -> wrapped Mesh.
+    wrapped : Mapping
+        Time index -> wrapped Mesh (read from the run folder when asked for).
     done, skipped : dict
         Stage ('wrap', 'project') -> list of time indices computed / reused.
     seconds : float
@@ -476,7 +502,7 @@ class MovieRun:
 
     output: Path
     frames: list[dict]
-    wrapped: dict[int, Mesh]
+    wrapped: Mapping[int, Mesh]
     done: dict[str, list[int]] = field(default_factory=dict)
     skipped: dict[str, list[int]] = field(default_factory=dict)
     seconds: float = 0.0
@@ -516,6 +542,7 @@ def run_movie(cfg: MovieConfig, force: bool = False, workers: int | None = None,
         project(state)
     finally:
         state.executor.close()
+        state.close()
     assemble(state, say)
     return _report_stage(state, write=report)
 

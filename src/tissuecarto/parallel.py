@@ -1,7 +1,10 @@
 """Executors for independent per-frame work: serial, local worker processes, dask.distributed.
 
 All executors share one interface, :meth:`Executor.run`, which calls ``fn(*args)`` for every
-argument tuple and yields ``(index, result)`` pairs as tasks finish (not in order). Results are
+argument tuple and yields ``(index, result)`` pairs as tasks finish (not in order). ``tasks``
+is any sequence (``len`` and indexing): the pools take a task's arguments only when a worker
+is about to be free (2 tasks in flight per worker), so a sequence that builds them on demand
+keeps memory bounded however many tasks there are. Results are
 returned to the calling process, which is the only one writing files; so the outputs of a run do
 not depend on the executor, only the time does.
 
@@ -21,7 +24,32 @@ import multiprocessing
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
-__all__ = ["DaskExecutor", "Executor", "ProcessExecutor", "SerialExecutor", "make_executor"]
+__all__ = ["DaskExecutor", "Executor", "LazyTasks", "ProcessExecutor", "SerialExecutor",
+           "make_executor"]
+
+
+class LazyTasks(Sequence):
+    """A sequence of ``n`` task argument tuples, ``build(i)`` called when an executor takes
+    task ``i``: a movie's meshes are then not all in memory at once.
+
+    Parameters
+    ----------
+    n : int
+        Number of tasks.
+    build : callable
+        ``build(i) -> tuple`` of the arguments of task ``i``.
+    """
+
+    def __init__(self, n: int, build: Callable[[int], tuple]):
+        self.n, self.build = int(n), build
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> tuple:
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        return self.build(i)
 
 
 class Executor:
@@ -82,17 +110,25 @@ class ProcessExecutor(Executor):
         return self._pool
 
     def run(self, fn, tasks):
-        from concurrent.futures import as_completed
+        from concurrent.futures import FIRST_COMPLETED, wait
 
-        if not tasks:
+        n = len(tasks)
+        if not n:
             return
         pool = self._get_pool()
-        futures = {pool.submit(fn, *args): i for i, args in enumerate(tasks)}
+        pending: dict = {}
+        nxt = 0
         try:
-            for fut in as_completed(futures):
-                yield futures[fut], fut.result()
+            while nxt < n or pending:
+                # a window of 2 tasks per worker: the others' arguments are not built yet
+                while nxt < n and len(pending) < 2 * self.workers:
+                    pending[pool.submit(fn, *tasks[nxt])] = nxt
+                    nxt += 1
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    yield pending.pop(fut), fut.result()
         except BaseException:
-            for fut in futures:
+            for fut in pending:
                 fut.cancel()
             raise
 
@@ -127,15 +163,28 @@ class DaskExecutor(Executor):
     def run(self, fn, tasks):
         from distributed import as_completed
 
-        if not tasks:
+        n = len(tasks)
+        if not n:
             return
-        futures = [self.client.submit(fn, *args, pure=False) for args in tasks]
-        index = {f.key: i for i, f in enumerate(futures)}
+        # a window of 2 tasks per worker thread: the others' arguments are not built yet
+        window = max(2, 2 * sum(self.client.nthreads().values()))
+        first = [self.client.submit(fn, *tasks[i], pure=False) for i in range(min(n, window))]
+        index = {f.key: i for i, f in enumerate(first)}
+        pending = set(first)
+        nxt = len(first)
+        queue = as_completed(first)
         try:
-            for fut in as_completed(futures):
-                yield index[fut.key], fut.result()
+            for fut in queue:
+                pending.discard(fut)
+                if nxt < n:
+                    new = self.client.submit(fn, *tasks[nxt], pure=False)
+                    index[new.key] = nxt
+                    pending.add(new)
+                    queue.add(new)
+                    nxt += 1
+                yield index.pop(fut.key), fut.result()
         except BaseException:
-            self.client.cancel(futures)
+            self.client.cancel(list(pending))
             raise
 
     def close(self):

@@ -120,31 +120,37 @@ def _draw_flips(ax, frames: list[dict]) -> str:
     return kind
 
 
-def projection_montage(stack: np.ndarray, times: list[int], max_frames: int = 10,
+def projection_montage(stack, times: list[int], max_frames: int = 10,
                        layer: int | None = None) -> bytes:
     """PNG montage of the projections: one row per channel, one column per (sampled) frame.
 
     Parameters
     ----------
-    stack : (T, Z, C, Y, X) float32
-        The movie hyperstack.
+    stack : (T, Z, C, Y, X) float32 array, or a sequence of T (Z, C, Y, X) frames
+        The movie hyperstack; only the sampled frames are indexed (a sequence that reads
+        them from disk, :meth:`tissuecarto.io.RunFolder.projections`, reads those alone).
     times : list of int
         Time index of each frame.
+    max_frames : int
+        At most this many frames (evenly spaced) are shown.
     layer : int, optional
         Which layer to show (default: the middle one).
     """
-    T, Z, C = stack.shape[:3]
+    T = len(stack)
     cols = np.unique(np.linspace(0, T - 1, min(T, max_frames)).round().astype(int))
+    first = np.asarray(stack[cols[0]])
+    Z, C = first.shape[:2]
     z = Z // 2 if layer is None else layer
+    shown = np.stack([first[z]] + [np.asarray(stack[i])[z] for i in cols[1:]])  # (n, C, Y, X)
     fig = _figure(1.6 * len(cols), 1.7 * C)
     axs = np.asarray(fig.subplots(C, len(cols), squeeze=False))
     for c in range(C):
-        vals = stack[cols, z, c]
+        vals = shown[:, c]
         fin = vals[np.isfinite(vals)]
         lo, hi = (np.percentile(fin, [1, 99.5]) if fin.size else (0.0, 1.0))
         for j, ti in enumerate(cols):
             ax = axs[c, j]
-            ax.imshow(np.nan_to_num(stack[ti, z, c], nan=lo), cmap="magma", vmin=lo,
+            ax.imshow(np.nan_to_num(shown[j, c], nan=lo), cmap="magma", vmin=lo,
                       vmax=hi if hi > lo else lo + 1, interpolation="nearest")
             ax.set_xticks([])
             ax.set_yticks([])
@@ -266,20 +272,18 @@ def write_report(run, cfg=None, extra: dict | None = None, *,
                                "drift": plot_drift(frames, median_px=drift_med,
                                                    max_px=drift_max)}
     times = [f["t"] for f in frames]
-    try:  # (T, Z, C, Y, X) true values; movie.tif drops a channel axis of one
-        stack = np.stack([RunFolder(out).read_projection(t) for t in times])
+    try:  # the sampled frames' projections alone are read (true values)
+        plots["montage"] = projection_montage(RunFolder(out).projections(times), times)
     except (RunFolderError, ValueError) as exc:
         import warnings
 
         warnings.warn(f"report: no projection montage: {exc}", UserWarning, stacklevel=2)
-    else:
-        plots["montage"] = projection_montage(stack, times)
-    wrapped = [run.wrapped[t] for t in times if t in run.wrapped]
-    if wrapped:
-        pick = sorted(set(np.linspace(0, len(wrapped) - 1, min(3, len(wrapped)))
+    have = [t for t in times if t in run.wrapped]
+    if have:  # three of them, read alone
+        pick = sorted(set(np.linspace(0, len(have) - 1, min(3, len(have)))
                           .round().astype(int).tolist()))
-        plots["uv_grid"] = render_uv_grid([wrapped[i] for i in pick],
-                                          [f"t={times[i]}" for i in pick])
+        plots["uv_grid"] = render_uv_grid([run.wrapped[have[i]] for i in pick],
+                                          [f"t={have[i]}" for i in pick])
     for name, png in plots.items():
         paths[name] = atomic_write_bytes(out / "plots" / f"{name}.png", png)
 

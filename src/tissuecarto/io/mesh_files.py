@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import warnings
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ from ..mesh import Mesh
 from .atomic import atomic_path
 from .obj import read_obj, write_obj
 
-__all__ = ["read_mesh", "write_mesh"]
+__all__ = ["MeshFiles", "read_mesh", "write_mesh"]
 
 _UV_KEYS = ("obj:vt", "uv", "UV", "texture_coordinates", "TCoords", "texcoord", "st")
 
@@ -35,6 +36,32 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
     if path.suffix.lower() == ".obj":
         return read_obj(path)
     return _read_meshio(path)
+
+
+class MeshFiles(Mapping):
+    """Time index -> the mesh in its file, read (:func:`read_mesh`) each time it is asked for
+    and not kept: a movie's input surfaces without all of them in memory.
+
+    Parameters
+    ----------
+    paths : dict
+        Time index -> mesh file.
+    """
+
+    def __init__(self, paths: dict[int, str | os.PathLike]):
+        self.paths = {t: Path(p) for t, p in paths.items()}
+
+    def __getitem__(self, t: int) -> Mesh:
+        return read_mesh(self.paths[t])
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.paths)
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __repr__(self) -> str:
+        return f"MeshFiles({len(self)} files)"
 
 
 def _read_meshio(path: Path) -> Mesh:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -186,15 +187,17 @@ class RunFolder:
         timings) goes into the sidecar, which is moved into place last."""
         write_projection_files(proj, self.projection_paths(t), extra=extra, dtype=dtype)
 
-    def write_movie(self, stack: np.ndarray, *, offsets, pixel_size_um=None,
+    def write_movie(self, frames: Sequence[np.ndarray], *, offsets, pixel_size_um=None,
                     frame_interval: float | None = None, dtype: str = "float32", hash: str,
                     bigtiff_threshold: int = BIGTIFF_THRESHOLD) -> None:
-        """Write ``movie.tif``, ``movie.ome.zarr`` and then ``movie.json``.
+        """Write ``movie.ome.zarr``, ``movie.tif`` and then ``movie.json``, a frame at a time.
 
         Parameters
         ----------
-        stack : (T, Z, C, Y, X) float array
-            Frames x layers x channels x rows x columns; NaN outside the map.
+        frames : sequence of (Z, C, Y, X) float arrays, or a (T, Z, C, Y, X) array
+            Each frame's layers x channels x rows x columns; NaN outside the map. Indexed one
+            frame at a time (twice for uint16: the range, then the values), so a sequence
+            that reads frames from disk (:meth:`projections`) keeps one frame in memory.
         offsets : (Z,) sequence of float
             Normal offsets of the layers in µm: the Z spacing (their mean step) and origin.
         pixel_size_um : float or (dy, dx), optional
@@ -215,37 +218,66 @@ class RunFolder:
             but most other TIFF readers (Bio-Formats among them) do not.
         """
         dtype = check_dtype(dtype)
-        stack = np.asarray(stack)
-        if stack.ndim != 5:
-            raise ValueError(f"write_movie: stack must be (T, Z, C, Y, X), got {stack.shape}")
+        n = len(frames)
+        if n == 0:
+            raise ValueError("write_movie: no frames")
+        first = np.asarray(frames[0])
+        if first.ndim != 4:
+            raise ValueError(f"write_movie: each frame must be (Z, C, Y, X), got {first.shape}")
+        shape = (n,) + first.shape
+        del first
         offsets = np.asarray(offsets, dtype=np.float64).reshape(-1)
-        if len(offsets) != stack.shape[1]:
-            raise ValueError(f"write_movie: {len(offsets)} offsets for {stack.shape[1]} layers")
-        if dtype == "uint16":  # one calibration for the movie, encoded a frame at a time
-            limits = finite_range(stack)
-            stored = np.empty(stack.shape, dtype=np.uint16)
-            c0, c1 = limits[0] - 1.0, 1.0  # (no frames)
-            for i in range(len(stack)):
-                stored[i], c0, c1 = encode_uint16(stack[i], limits)
+        if len(offsets) != shape[1]:
+            raise ValueError(f"write_movie: {len(offsets)} offsets for {shape[1]} layers")
+
+        def frame(i: int) -> np.ndarray:
+            f = np.asarray(frames[i])
+            if f.shape != shape[1:]:
+                raise ValueError(f"write_movie: frame {i} is {f.shape}, frame 0 {shape[1:]}")
+            return f
+
+        if dtype == "uint16":  # one calibration for the movie: the range over every frame
+            def frame_range(i: int) -> tuple[float, float] | None:
+                f = frame(i)
+                return finite_range(f) if np.isfinite(f).any() else None
+
+            ranges = [r for i in range(n) if (r := frame_range(i)) is not None]
+            limits = (min(r[0] for r in ranges), max(r[1] for r in ranges)) if ranges \
+                else (0.0, 0.0)
+            c0, c1 = encode_uint16(np.full((1,), np.nan, np.float32), limits)[1:]
             calibration = value_calibration(c0, c1)
+
+            def stored(i: int) -> np.ndarray:
+                return encode_uint16(frame(i), limits)[0]
         else:
-            stored, calibration = np.asarray(stack, dtype=np.float32), None
+            calibration = None
+
+            def stored(i: int) -> np.ndarray:
+                return np.asarray(frame(i), dtype=np.float32)
+        out_dtype = np.dtype(np.uint16 if dtype == "uint16" else np.float32)
         dz = float(np.diff(offsets).mean()) if len(offsets) > 1 else 1.0
         if pixel_size_um is None:
             px, unit = (1.0, 1.0), "pixel"
         else:
             px, unit = tuple(float(v) for v in np.broadcast_to(pixel_size_um, (2,))), "um"
-        fmt = "ome-bigtiff" if stored.nbytes > bigtiff_threshold else "imagej"
-        self._write_movie_tiff(stored, fmt, offsets, dz, px, unit, frame_interval, calibration)
-        self._write_movie_zarr(stored, offsets, dz, px, unit, frame_interval, calibration)
+        fmt = "ome-bigtiff" if int(np.prod(shape)) * out_dtype.itemsize > bigtiff_threshold \
+            else "imagej"
+        # the OME-Zarr first, frame by frame; movie.tif then from it, page by page
+        with atomic_dir(self.movie_zarr) as ztmp:
+            arr = self._write_movie_zarr(ztmp, shape, out_dtype, stored, offsets, dz, px, unit,
+                                         frame_interval, calibration)
+            self._write_movie_tiff(arr, shape, out_dtype, fmt, offsets, dz, px, unit,
+                                   frame_interval, calibration)
         atomic_write_text(self.movie_json, json.dumps({
-            "hash": hash, "shape": list(stack.shape), "axes": "TZCYX", "dtype": dtype,
+            "hash": hash, "shape": list(shape), "axes": "TZCYX", "dtype": dtype,
             "value_calibration": calibration, "tiff": fmt,
             "normal_offsets_um": offsets.tolist(), "pixel_size_um_yx": list(px),
             "frame_interval_s": frame_interval}))
 
-    def _write_movie_tiff(self, stored, fmt, offsets, dz, px, unit, frame_interval,
+    def _write_movie_tiff(self, arr, shape, dtype, fmt, offsets, dz, px, unit, frame_interval,
                           calibration) -> None:
+        """movie.tif from the OME-Zarr array ``arr`` (t, c, z, y, x), one page (y, x) at a
+        time in TZC order."""
         import tifffile
 
         res = (1.0 / px[1], 1.0 / px[0])
@@ -270,37 +302,48 @@ class RunFolder:
             if frame_interval is not None:
                 md.update({"TimeIncrement": float(frame_interval), "TimeIncrementUnit": "s"})
             kwargs = {"ome": True, "bigtiff": True, "metadata": md}
-        with atomic_path(self.movie_tiff) as tmp:
-            tifffile.imwrite(tmp, np.ascontiguousarray(stored), resolution=res, **kwargs)
+        t, z, c = shape[:3]
 
-    def _write_movie_zarr(self, stored, offsets, dz, px, unit, frame_interval,
-                          calibration) -> None:
+        def pages():
+            for i in range(t):
+                f = arr[i]  # (c, z, y, x): one frame read back
+                for j in range(z):
+                    for k in range(c):
+                        yield f[k, j]
+
+        with atomic_path(self.movie_tiff) as tmp:
+            tifffile.imwrite(tmp, pages(), shape=shape, dtype=dtype, resolution=res, **kwargs)
+
+    def _write_movie_zarr(self, folder, shape, dtype, stored, offsets, dz, px, unit,
+                          frame_interval, calibration):
+        """The OME-Zarr in ``folder``, frame ``i`` from ``stored(i)`` (Z, C, Y, X); returns its
+        array (t, c, z, y, x)."""
         import zarr
 
-        t, z, c, y, x = stored.shape
+        t, z, c, y, x = shape
         space = {"type": "space", "unit": "micrometer"} if unit == "um" else {"type": "space"}
-        with atomic_dir(self.movie_zarr) as tmp:
-            root = zarr.open_group(str(tmp), mode="w", zarr_format=2)
-            arr = root.create_array("0", shape=(t, c, z, y, x), dtype=stored.dtype,
-                                    chunks=(1, 1, 1, y, x))
-            for i in range(t):  # one frame at a time: (Z, C, Y, X) -> (C, Z, Y, X)
-                arr[i] = np.transpose(stored[i], (1, 0, 2, 3))
-            time_axis = {"name": "t", "type": "time"}
-            if frame_interval is not None:
-                time_axis["unit"] = "second"
-            root.attrs["multiscales"] = [{
-                "version": "0.4", "name": self.movie_zarr.stem,
-                "axes": [time_axis, {"name": "c", "type": "channel"},
-                         {"name": "z", "type": "space", "unit": "micrometer"},
-                         {"name": "y", **space}, {"name": "x", **space}],
-                "datasets": [{"path": "0", "coordinateTransformations": [
-                    {"type": "scale", "scale": [float(frame_interval or 1.0), 1.0, dz,
-                                                px[0], px[1]]},
-                    {"type": "translation",
-                     "translation": [0.0, 0.0, float(offsets[0]), 0.0, 0.0]}]}],
-            }]
-            root.attrs["tissuecarto"] = {"value_calibration": calibration,
-                                         "normal_offsets_um": offsets.tolist()}
+        root = zarr.open_group(str(folder), mode="w", zarr_format=2)
+        arr = root.create_array("0", shape=(t, c, z, y, x), dtype=dtype,
+                                chunks=(1, 1, 1, y, x))
+        for i in range(t):  # one frame at a time: (Z, C, Y, X) -> (C, Z, Y, X)
+            arr[i] = np.transpose(stored(i), (1, 0, 2, 3))
+        time_axis = {"name": "t", "type": "time"}
+        if frame_interval is not None:
+            time_axis["unit"] = "second"
+        root.attrs["multiscales"] = [{
+            "version": "0.4", "name": self.movie_zarr.stem,
+            "axes": [time_axis, {"name": "c", "type": "channel"},
+                     {"name": "z", "type": "space", "unit": "micrometer"},
+                     {"name": "y", **space}, {"name": "x", **space}],
+            "datasets": [{"path": "0", "coordinateTransformations": [
+                {"type": "scale", "scale": [float(frame_interval or 1.0), 1.0, dz,
+                                            px[0], px[1]]},
+                {"type": "translation",
+                 "translation": [0.0, 0.0, float(offsets[0]), 0.0, 0.0]}]}],
+        }]
+        root.attrs["tissuecarto"] = {"value_calibration": calibration,
+                                     "normal_offsets_um": offsets.tolist()}
+        return arr
 
     # ----------------------------------------------------------------------------- reading
     def read_run_info(self) -> dict:
@@ -387,16 +430,36 @@ class RunFolder:
         """
         from .mesh_files import read_mesh
 
+        report = self.read_wrap_report(t)
+        return read_mesh(self.wrap_mesh_path(t)).replace(name=f"frame_{int(t):04d}"), report
+
+    def read_wrap_report(self, t: int) -> dict:
+        """Frame ``t``'s wrap report (:meth:`read_wrap` without reading the mesh)."""
         obj, side = self.wrap_mesh_path(t), self.wrap_sidecar_path(t)
         if not obj.exists():
             raise RunFolderError(f"{self.path}: frame {t} has no wrapped mesh: {obj} is missing")
-        report: dict = {}
-        if side.exists():
-            meta = _read_json(side)
-            if not isinstance(meta, dict) or not isinstance(meta.get("report", {}), dict):
-                raise RunFolderError(f"{side}: cannot read the wrap's sidecar")
-            report = meta.get("report", {})
-        return read_mesh(obj).replace(name=f"frame_{int(t):04d}"), report
+        if not side.exists():
+            return {}
+        meta = _read_json(side)
+        if not isinstance(meta, dict) or not isinstance(meta.get("report", {}), dict):
+            raise RunFolderError(f"{side}: cannot read the wrap's sidecar")
+        return meta.get("report", {})
+
+    def wraps(self, reports: dict[int, dict]) -> Mapping:
+        """Time index -> (wrapped mesh, report) for the frames of ``reports`` (their reports
+        as given), each mesh read from the run folder when asked for."""
+        return _FolderWraps(self, reports)
+
+    def wrapped_meshes(self, times: Sequence[int]) -> Mapping:
+        """Time index -> wrapped mesh for the ``times`` that have one, read from the run
+        folder when asked for (nothing kept)."""
+        return _FolderWraps(self, {t: None for t in times if self.wrap_mesh_path(t).exists()},
+                            meshes_only=True)
+
+    def projections(self, times: Sequence[int]) -> Sequence[np.ndarray]:
+        """The frames' projections as a sequence, each (Z, C, Y, X) float32 read
+        (:meth:`read_projection`) when indexed: what :meth:`write_movie` takes."""
+        return _FolderProjections(self, list(times))
 
     def projection_sidecar(self, t: int) -> dict | None:
         """Frame ``t``'s projection sidecar; None if it is missing or unreadable."""
@@ -487,6 +550,38 @@ class RunFolder:
         if not isinstance(rep, dict):
             raise RunFolderError(f"{f}: expected a JSON object")
         return rep
+
+
+class _FolderWraps(Mapping):
+    """Time index -> (mesh, report), or mesh alone, read from a run folder when asked for."""
+
+    def __init__(self, files: RunFolder, reports: dict, meshes_only: bool = False):
+        self.files, self.reports, self.meshes_only = files, dict(reports), meshes_only
+
+    def __getitem__(self, t: int):
+        if t not in self.reports:
+            raise KeyError(t)
+        mesh = self.files.read_wrap(t)[0]
+        return mesh if self.meshes_only else (mesh, self.reports[t])
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.reports)
+
+    def __len__(self) -> int:
+        return len(self.reports)
+
+
+class _FolderProjections(Sequence):
+    """The projections of ``times``, each read when indexed."""
+
+    def __init__(self, files: RunFolder, times: list[int]):
+        self.files, self.times = files, times
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self.files.read_projection(self.times[i])
 
 
 def to_zcyx(data: np.ndarray, axes: str, path: Path | str = "") -> np.ndarray:

@@ -6,15 +6,20 @@ See :mod:`tissuecarto.regimes`.
 
 from __future__ import annotations
 
+import os
 import warnings
-from collections.abc import Callable, Iterable
+from collections import OrderedDict
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..io.spill import SpillDict, WrapStore
 from ..mesh import Mesh
 from ..options import WrapOptions
+from ..parallel import LazyTasks
 from .steps import (
     Pattern,
     align_frame,
@@ -220,6 +225,33 @@ def fitting_target(target: Mesh, keyframe: Mesh, keyframe_defects=None) -> Mesh:
     return out
 
 
+class _FittedTargets(Mapping):
+    """Time index -> the frame's surface as the solvers use it (:func:`fitting_target`),
+    computed when first asked for from ``inputs`` (a mapping that may read files); the last
+    ``keep`` kept (all of them when ``keep`` is None)."""
+
+    def __init__(self, inputs: Mapping[int, Mesh], fit: Callable[[int, Mesh], Mesh],
+                 keep: int | None):
+        self.inputs, self.fit, self.keep = inputs, fit, keep
+        self._cache: OrderedDict[int, Mesh] = OrderedDict()
+
+    def __getitem__(self, t: int) -> Mesh:
+        if t in self._cache:
+            self._cache.move_to_end(t)
+            return self._cache[t]
+        out = self.fit(t, self.inputs[t])
+        self._cache[t] = out
+        while self.keep is not None and len(self._cache) > self.keep:
+            self._cache.popitem(last=False)
+        return out
+
+    def __iter__(self):
+        return iter(self.inputs)
+
+    def __len__(self) -> int:
+        return len(self.inputs)
+
+
 def _wrap_task(source: Mesh, target: Mesh, keyframe: Mesh, regime: str, options: WrapOptions,
                pattern: tuple | None, prefer: dict | None = None) -> tuple[Mesh, dict]:
     """One frame's wrap in a worker. ``pattern``: (VolumeSource, t, reference t) for an
@@ -250,14 +282,16 @@ class FrameRun:
       wrap (:meth:`follow_neighbour`), the Moebius alignments that start from their
       neighbour's, then the chained frames, each from its neighbour's wrap.
 
-    ``result`` maps each time index to (mesh, report). Parameters: see :func:`wrap_frames`.
+    ``result`` maps each time index to (mesh, report) (a
+    :class:`~tissuecarto.io.spill.WrapStore`). Parameters: see :func:`wrap_frames`.
     """
 
-    def __init__(self, frames: list[FrameWrap], targets: dict[int, Mesh],
+    def __init__(self, frames: list[FrameWrap], targets: Mapping[int, Mesh],
                  keyframes: dict[int, Mesh], options: WrapOptions, *,
                  times: list[int] | None = None, volumes: VolumeSource | None = None,
-                 done: dict | None = None,
-                 on_wrapped: Callable[[int, Mesh, dict], None] | None = None):
+                 done: Mapping | None = None,
+                 on_wrapped: Callable[[int, Mesh, dict], None] | None = None,
+                 spill: str | os.PathLike | None = None):
         self.frames = {f.t: f for f in frames}
         self.times = list(times or sorted(self.frames))
         self.pos = {t: i for i, t in enumerate(self.times)}
@@ -270,16 +304,31 @@ class FrameRun:
         from ..hygiene import diagnose_mesh
 
         defects = {k: diagnose_mesh(m) for k, m in self.keyframes.items()}
-        self.targets = {t: fitting_target(m, self.keyframes[k], defects[k])
-                        if t in self.frames and (k := self.frames[t].keyframe) is not None
-                        else m for t, m in targets.items()}
+
+        def fit(t: int, m: Mesh) -> Mesh:
+            k = self.frames[t].keyframe if t in self.frames else None
+            return m if k is None else fitting_target(m, self.keyframes[k], defects[k])
+
+        # with ``spill``, the wraps live in that folder (the last few in memory too) and the
+        # targets are fitted when needed: memory does not grow with the number of frames
+        keep = None if spill is None else 3
+        self.targets = _FittedTargets(targets, fit, keep)
         self.options, self.volumes, self.on_wrapped = options, volumes, on_wrapped
-        self.result: dict[int, tuple[Mesh, dict]] = dict(done or {})
-        self._mesh = {t: self._compact(t, m) for t, (m, _) in self.result.items()}
+        folder = None if spill is None else Path(spill)
+
+        def store(name: str) -> WrapStore:
+            return WrapStore(None if folder is None else folder / name, keep=2)
+
+        self.result = store("result")
+        self._mesh = SpillDict(None if folder is None else folder / "compact", keep=4)
+        for t in done or {}:
+            m, rep = done[t]
+            self.result[t] = (m, rep)
+            self._mesh[t] = self._compact(t, m)
         self.warm = warm_starts(self.frames, self.times, options, volumes is not None)
         self.todo = [t for t in self.times if t in self.frames and t not in self.result]
-        self.unaligned: dict[int, tuple[Mesh, dict]] = {}
-        self.ambiguous: dict[int, tuple[Mesh, dict]] = {}  # finished after follow_neighbour
+        self.unaligned = store("unaligned")
+        self.ambiguous = store("ambiguous")  # finished after follow_neighbour
         self.need: set[int] = set()
 
     def _compact(self, t: int, mesh: Mesh) -> Mesh:
@@ -346,12 +395,15 @@ class FrameRun:
         for t in [t for t in self.todo if t == self.frames[t].keyframe]:
             self._finish(t, *_keyframe_report(self.keyframes[t], self.targets[t]))
         indep = self.independent_frames()
-        tasks = []
-        for t in indep:
+
+        def task(i: int) -> tuple:
+            t = indep[i]
             key = self.keyframes[self.frames[t].keyframe]
             ref = self._reference(t)
             pat = None if ref is None or t in self.warm else (self.volumes, t, ref)
-            tasks.append((key, self.targets[t], key, self.frames[t].regime, self.options, pat))
+            return key, self.targets[t], key, self.frames[t].regime, self.options, pat
+
+        tasks = LazyTasks(len(indep), task)
         for i, (mesh, rep) in (executor or SerialExecutor()).run(_wrap_task, tasks):
             t = indep[i]
             if t in self.warm:
@@ -381,7 +433,7 @@ class FrameRun:
         f = self.frames[t]
         key = self.keyframes[f.keyframe]
         n = self._towards_keyframe(t)
-        n_rep = self.result[n][1] if n in self.result else None
+        n_rep = self.result.report(n) if n in self.result else None
         prefer = moebius_prefer(rep, self._mesh[n], n_rep, key)
         if prefer is None:
             step = rep.get("step") or {}
@@ -414,7 +466,7 @@ class FrameRun:
             n, pat = self.warm[t], self._pattern(t)
             start = None
             if n in self.unaligned and n in self.result:
-                start, choice = alignment_start(mesh, self._mesh[n], self.unaligned[n][0],
+                start, choice = alignment_start(mesh, self._mesh[n], self.unaligned.mesh(n),
                                                 self.targets[t], pat)
                 rep = dict(rep, step=dict(rep.get("step") or {}, pattern_start=choice))
             (mesh, rep2), caught = _record_warnings(align_frame, mesh, rep, self.targets[t],
@@ -433,9 +485,9 @@ class FrameRun:
 
 def wrap_frames(frames: list[FrameWrap], targets: dict[int, Mesh], keyframes: dict[int, Mesh],
                 options: WrapOptions, *, times: list[int] | None = None,
-                volumes: VolumeSource | None = None, done: dict | None = None,
-                executor=None, on_wrapped: Callable[[int, Mesh, dict], None] | None = None
-                ) -> dict[int, tuple[Mesh, dict]]:
+                volumes: VolumeSource | None = None, done: Mapping | None = None,
+                executor=None, on_wrapped: Callable[[int, Mesh, dict], None] | None = None,
+                spill: str | os.PathLike | None = None) -> WrapStore:
     """Wrap every frame of a plan: keyframes, the independent frames (on ``executor``), then,
     in turn, the warm-started Moebius alignments and the chained frames (:class:`FrameRun`).
 
@@ -458,14 +510,18 @@ def wrap_frames(frames: list[FrameWrap], targets: dict[int, Mesh], keyframes: di
         Runs the independent frames (default: serially, here).
     on_wrapped : callable, optional
         ``on_wrapped(t, mesh, report)`` as each frame is finished (to save it).
+    spill : path, optional
+        A folder (the caller's; emptied by nobody) where the wraps are kept on disk, a few in
+        memory, and targets fitted when needed: memory then does not grow with frames.
+        None keeps everything in memory.
 
     Returns
     -------
-    dict
+    WrapStore
         Time index -> (mesh, report) for every frame, ``done`` ones included.
     """
     run = FrameRun(frames, targets, keyframes, options, times=times, volumes=volumes,
-                   done=done, on_wrapped=on_wrapped)
+                   done=done, on_wrapped=on_wrapped, spill=spill)
     run.independent(executor)
     run.in_turn()
     return run.result
