@@ -3,9 +3,9 @@
 Each point runs in its own subprocess, so its peak memory (``ru_maxrss``, the resident set of
 that one worker) is its own. Four axes, each stage its own line in ``docs/scaling.png``:
 
-- ``frames``: the movie pipeline (``run_movie``, shrink-wrap regime, 2000-vertex egg, grid 256,
-  3 layers) on 10 / 50 / 100 synthetic frames: seconds per frame of wrap, project, and the rest
-  (preflight, assembling movie.tif / OME-Zarr, reports), and the peak RSS.
+- ``frames``: the movie pipeline (shrink-wrap regime, 2000-vertex egg, grid 256, 3 layers) on
+  10 / 50 / 100 synthetic frames, generated in one process and run in another: seconds per
+  frame of each stage (plan, wrap, align, project, assemble, report) and the peak RSS.
 - ``volume``: one frame of a synthetic uint16 volume from 128^3 up to 500x1000x1000 voxels,
   written lazily (OME-Zarr chunk by chunk, 64^3 chunks; TIFF page by page), read lazily
   (``read_volume(lazy=True)``), normalized with given limits and projected (an ellipsoid
@@ -19,6 +19,11 @@ that one worker) is its own. Four axes, each stage its own line in ``docs/scalin
   (independent frames) run with ``--workers 1`` against the cluster.
 - ``grid``: projection of the 20k-vertex midgut (bench_projection's setup) at grid 256 .. 2048
   and 3 .. 9 layers: seconds per million (pixel x layer).
+- ``bigmovie`` (asked for by name): ``--big-frames`` (100) frames of ``--big-volume``
+  (500x1000x1000) uint16 OME-Zarr volumes, ``--big-distinct`` (4) distinct files that the
+  frames link to in turn (disk: 4 of them), a 40k-vertex ellipsoid moving rigidly, rigid
+  regime, grid 1024, 5 layers, uint16 output, ``--workers``: each stage's seconds, the main
+  process's and the largest worker's peak RSS.
 
 Run:  .venv/bin/python benchmarks/bench_scale.py [--quick] [--axes frames,volume,...]
       [--frames 10,50,100] [--volumes 128,256,...] [--vertices 5000,20000,100000]
@@ -48,6 +53,7 @@ HERE = Path(__file__).resolve().parent
 VOLUME_SIZES = {"128": (128, 128, 128), "256": (256, 256, 256), "256x512": (256, 512, 512),
                 "500x1000": (500, 1000, 1000)}
 CHUNK = 64
+STAGES = ("plan", "wrap", "align", "project", "assemble", "report")
 
 
 def _rss_mb() -> float:
@@ -59,38 +65,53 @@ def _children_rss_mb() -> float:
 
 
 # ----------------------------------------------------------------------------- one point each
-def point_frames(n_frames: int, workers: int, tmp: Path, n_vertices: int = 2000,
-                 grid: int = 256) -> dict:
-    from tissuecarto.config import load_config
-    from tissuecarto.movie import run_movie
+def gen_frames(n_frames: int, tmp: Path, n_vertices: int = 2000, grid: int = 256) -> dict:
+    """Write the frames sweep's synthetic movie (run in its own process: the movie's run is
+    measured in another, without the generator's memory)."""
     from tissuecarto.synthetic import synthetic_movie, write_synthetic_movie
 
     t0 = time.perf_counter()
     mv = synthetic_movie(shape="egg", deformation="moderate", n_frames=n_frames,
                          n_vertices=n_vertices, channels=("spots",), seed=0)
     toml = write_synthetic_movie(tmp / "movie", movie=mv, regime="shrinkwrap", grid=grid)
-    del mv
-    gen = time.perf_counter() - t0
-    cfg = load_config(toml)
-    marks: list[float] = []
+    return {"toml": str(toml), "generate_s": time.perf_counter() - t0}
 
-    def mark(_msg, marks=marks):
-        marks.append(time.perf_counter())
 
+def _run_stages(cfg, workers: int) -> dict:
+    """Run a movie stage by stage (tissuecarto.movie's plan, wrap, align, project, assemble,
+    report), timing each: seconds per stage."""
+    from tissuecarto import movie
+    from tissuecarto.parallel import make_executor
+
+    out = {}
     t0 = time.perf_counter()
-    res = run_movie(cfg, workers=workers, progress=False, report=True, log=mark)
-    total = time.perf_counter() - t0
-    # assembling (movie.tif / OME-Zarr / report) runs after the last per-frame log line:
-    # timed around the public run_movie from its log, not inside movie.py
-    assemble = total - ((marks[-1] - t0) if marks else total)
-    wrap = float(sum(f["timings"]["wrap"] or 0 for f in res.frames))
-    proj = float(sum(f["timings"]["project"] or 0 for f in res.frames))
-    # per-frame timings are the workers' own seconds: with several workers they add up to
-    # more than the wall time, so the rest is taken against their share
-    rest = max(total - (wrap + proj) / max(workers, 1), 0.0)
-    return {"frames": n_frames, "workers": workers, "generate_s": gen, "total_s": total,
-            "wrap_s": wrap, "project_s": proj, "rest_s": rest, "assemble_s": assemble,
-            "vertices": n_vertices, "grid": grid}
+    state = movie.plan(cfg, progress=False)
+    out["plan_s"] = time.perf_counter() - t0
+    state.executor = make_executor(workers)
+    try:
+        for name, stage in (("wrap", movie.wrap), ("align", movie.align),
+                            ("project", movie.project)):
+            t0 = time.perf_counter()
+            stage(state)
+            out[f"{name}_s"] = time.perf_counter() - t0
+    finally:
+        state.executor.close()
+        state.close()
+    t0 = time.perf_counter()
+    movie.assemble(state)
+    out["assemble_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    movie.report(state)
+    out["report_s"] = time.perf_counter() - t0
+    out["total_s"] = sum(out.values())
+    return out
+
+
+def point_frames(toml: str, workers: int) -> dict:
+    from tissuecarto.config import load_config
+
+    cfg = load_config(toml)
+    return dict(_run_stages(cfg, workers), frames=len(cfg.times), workers=workers)
 
 
 def _shell_chunk(shape, box) -> np.ndarray:
@@ -174,6 +195,68 @@ def point_volume(path: Path, shape) -> dict:
             "mesh_vertices": mesh.n_vertices, "quantiles_s": t_quant, "project_s": t_proj,
             "blocks_read": proj.params.get("blocks_read", [None])[0], "blocks_total": nb,
             "rss_start_mb": rss0, "rss_after_quantiles_mb": rss_q}
+
+
+def write_big_movie(folder: Path, n_frames: int, shape, n_volumes: int, n_sub: int = 6,
+                    grid: int = 1024) -> Path:
+    """A movie of ``n_frames`` frames of ``shape`` uint16 OME-Zarr volumes (the shell volume,
+    written lazily chunk row by chunk row): ``n_volumes`` distinct files, the frames' image
+    entries links to them in turn (so the disk holds ``n_volumes`` of them), and per frame the
+    ellipsoid of the shell moved rigidly (oscillating, up to 2 µm and 1 degree). Rigid regime,
+    1024 grid, 5 layers, uint16 output."""
+    from tissuecarto.io import write_mesh
+    from tissuecarto.synthetic import _rotation_matrix
+
+    (folder / "volumes").mkdir(parents=True)
+    (folder / "meshes").mkdir()
+    distinct = []
+    for k in range(n_volumes):
+        d = folder / f"distinct_{k}"
+        d.mkdir()
+        distinct.append(write_volume(shape, "zarr", d))
+    key = _ellipsoid_uv(shape, n_sub)
+    c = (np.asarray(shape) - 1) / 2.0
+    for t in range(n_frames):
+        os.symlink(distinct[t % n_volumes], folder / "volumes" / f"vol_{t:04d}.zarr")
+        ph = 2 * np.pi * t / 25.0
+        R = _rotation_matrix((0.3, 0.2, 1.0), np.sin(ph))  # degrees
+        v = (key.vertices - c) @ R.T + c + 2.0 * np.array([np.sin(ph), np.cos(ph), 0.0])
+        write_mesh(key.replace(vertices=v, uv=None, uv_faces=None),
+                   folder / "meshes" / f"mesh_{t:04d}.obj")
+    write_mesh(key, folder / "keyframe.obj")
+    toml = folder / "movie.toml"
+    toml.write_text(f"""[frames]
+mesh = "meshes/mesh_{{t:04d}}.obj"
+image = "volumes/vol_{{t:04d}}.zarr"
+times = [0, {n_frames - 1}]
+
+[[keyframes]]
+t = 0
+mesh = "keyframe.obj"
+
+[wrapping]
+regime = "rigid"
+
+[projection]
+grid = {grid}
+offsets = [-2, -1, 0, 1, 2]
+normalize = "quantiles"
+dtype = "uint16"
+
+[output]
+folder = "out"
+""")
+    return toml
+
+
+def point_bigmovie(toml: str, workers: int) -> dict:
+    from tissuecarto.config import load_config
+
+    cfg = load_config(toml)
+    out = dict(_run_stages(cfg, workers), frames=len(cfg.times), workers=workers)
+    mv = cfg.output / "movie.tif"
+    out["movie_tif_gb"] = mv.stat().st_size / 2**30 if mv.exists() else None
+    return out
 
 
 def point_vertices(n: int) -> dict:
@@ -325,9 +408,12 @@ def _run_point(args: list[str], timeout: float) -> dict | None:
 def _point_main(argv: list[str]) -> int:
     warnings.simplefilter("ignore")
     kind = argv[0]
-    if kind == "frames":
-        res = point_frames(int(argv[1]), int(argv[2]), Path(argv[3]),
-                           *(int(a) for a in argv[4:6]))
+    if kind == "genframes":
+        res = gen_frames(int(argv[1]), Path(argv[2]), *(int(a) for a in argv[3:5]))
+    elif kind == "frames":
+        res = point_frames(argv[1], int(argv[2]))
+    elif kind == "bigmovie":
+        res = point_bigmovie(argv[1], int(argv[2]))
     elif kind == "volume":
         res = point_volume(Path(argv[1]), tuple(int(s) for s in argv[2].split(",")))
     elif kind == "vertices":
@@ -357,16 +443,15 @@ def plot(results: dict, out: Path) -> None:
     ax, axm = axes[0, 0], axes[1, 0]
     if fr:
         n = [r["frames"] for r in fr]
-        for key, lab in (("wrap_s", "wrap + align (worker s)"),
-                         ("project_s", "project (worker s)"), ("assemble_s", "assemble"),
-                         ("total_s", "total (wall)")):
+        for key, lab in [(f"{k}_s", k) for k in STAGES] + [("total_s", "total")]:
             if all(key in r for r in fr):
                 ax.plot(n, [r[key] / r["frames"] for r in fr], "o-", label=lab)
         ax.legend(fontsize=7)
         axm.plot(n, [r["peak_rss_mb"] for r in fr], "o-", label="main process")
         if any(r["children_peak_rss_mb"] > 0 for r in fr):
             axm.plot(n, [r["children_peak_rss_mb"] for r in fr], "s--", label="largest worker")
-    ax.set(title="movie: s per frame vs frames", xlabel="frames", ylabel="s / frame")
+    ax.set(title="movie: s per frame vs frames (wall, per stage)", xlabel="frames",
+           ylabel="s / frame")
     axm.set(title="movie: peak RSS vs frames", xlabel="frames", ylabel="MB")
     # volume
     vo = results.get("volume", [])
@@ -436,7 +521,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
     ap.add_argument("--axes", default="frames,volume,vertices,grid",
                     help="any of frames, volume, vertices, grid, dask (LocalCluster of 2 "
-                         "workers against --workers 1 on the first --frames count)")
+                         "workers against --workers 1 on the first --frames count), "
+                         "bigmovie (--big-frames frames of --big-volume volumes, --workers)")
     ap.add_argument("--frames", default=None, help="e.g. 10,50,100")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--frame-vertices", type=int, default=2000,
@@ -447,6 +533,11 @@ def main(argv=None) -> int:
     ap.add_argument("--vertices", default=None, help="e.g. 5000,20000,100000")
     ap.add_argument("--grids", default=None, help="e.g. 256,512,1024,2048")
     ap.add_argument("--layers", default="3,5,9")
+    ap.add_argument("--big-frames", type=int, default=100,
+                    help="frames of the bigmovie axis (rigid, 1024 grid, 5 layers, uint16)")
+    ap.add_argument("--big-volume", default="500x1000", help=f"from {','.join(VOLUME_SIZES)}")
+    ap.add_argument("--big-distinct", type=int, default=4,
+                    help="distinct volume files of the bigmovie (frames link to them in turn)")
     ap.add_argument("--timeout", type=float, default=1800)
     ap.add_argument("--tmp", default=None, help="folder for the data (default: a temp dir)")
     ap.add_argument("--out", default=str(HERE.parent / "docs" / "scaling.png"))
@@ -470,18 +561,18 @@ def main(argv=None) -> int:
             for n in frames:
                 d = tmp / f"frames{n}"
                 d.mkdir()
-                r = _run_point(["frames", str(n), str(args.workers), str(d),
-                                str(args.frame_vertices), str(args.frame_grid)], args.timeout)
+                g = _run_point(["genframes", str(n), str(d), str(args.frame_vertices),
+                                str(args.frame_grid)], args.timeout)
+                r = g and _run_point(["frames", g["toml"], str(args.workers)], args.timeout)
                 shutil.rmtree(d, ignore_errors=True)
                 if r:
                     results["frames"].append(r)
                     _save(results)
-                    print(f"frames {n} (workers {r['workers']}): per frame wrap "
-                          f"{r['wrap_s'] / n:.3f} s, project {r['project_s'] / n:.3f} s, rest "
-                          f"{r['rest_s'] / n:.3f} s; assemble {r['assemble_s']:.2f} s; total "
-                          f"{r['total_s']:.1f} s, peak RSS "
-                          f"{r['peak_rss_mb']:.0f} MB, workers' peak "
-                          f"{r['children_peak_rss_mb']:.0f} MB (load {r['load']})", flush=True)
+                    print(f"frames {n} (workers {r['workers']}): per frame "
+                          + ", ".join(f"{k} {r[k + '_s'] / n:.3f} s" for k in STAGES)
+                          + f"; total {r['total_s']:.1f} s, peak RSS {r['peak_rss_mb']:.0f} MB, "
+                          f"workers' peak {r['children_peak_rss_mb']:.0f} MB (load "
+                          f"{r['load']})", flush=True)
         if len(results.get("frames", [])) >= 2:
             fr = results["frames"]
             nn = np.array([r["frames"] for r in fr], float)
@@ -531,6 +622,29 @@ def main(argv=None) -> int:
                               f"{r['peak_rss_mb']:.0f} MB (uint16 volume "
                               f"{r['voxels'] * 2 / 2**20:.0f} MB; load {r['load']})",
                               flush=True)
+        if "bigmovie" in axes:
+            shape = VOLUME_SIZES[args.big_volume]
+            d = tmp / "bigmovie"
+            t0 = time.perf_counter()
+            toml = write_big_movie(d, args.big_frames, shape, args.big_distinct)
+            gen = time.perf_counter() - t0
+            disk = sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
+            r = _run_point(["bigmovie", str(toml), str(args.workers)], args.timeout)
+            if r:
+                r.update(generate_s=gen, disk_gb=disk / 2**30, volume=list(shape),
+                         volume_gb=float(np.prod(shape)) * 2 / 2**30)
+                results["bigmovie"].append(r)
+                _save(results)
+                bound = r["peak_rss_mb"] + r["workers"] * r["children_peak_rss_mb"]
+                print(f"big movie: {r['frames']} frames of {shape} uint16 "
+                      f"({r['volume_gb']:.2f} GB each; {args.big_distinct} distinct files, "
+                      f"{r['disk_gb']:.1f} GB on disk), --workers {r['workers']}: "
+                      + ", ".join(f"{k} {r[k + '_s']:.1f} s" for k in STAGES)
+                      + f"; total {r['total_s']:.0f} s; peak RSS main {r['peak_rss_mb']:.0f} MB, "
+                      f"largest worker {r['children_peak_rss_mb']:.0f} MB, main + workers x "
+                      f"largest {bound:.0f} MB; movie.tif {r['movie_tif_gb']:.2f} GB (load "
+                      f"{r['load']})", flush=True)
+            shutil.rmtree(d, ignore_errors=True)
         if "dask" in axes:
             d = tmp / "dask"
             d.mkdir()
