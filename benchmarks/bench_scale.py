@@ -64,6 +64,55 @@ def _children_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
 
 
+class TreeMemory:
+    """Samples the resident memory of this process and all its descendants (worker processes)
+    every ``interval`` s in a thread: the peak of their sum, of this process alone and of the
+    largest worker. (``ru_maxrss`` of children cannot say this: on Linux a child started by
+    fork + exec inherits its parent's high-water mark at the fork.)"""
+
+    def __init__(self, interval: float = 0.1):
+        import threading
+
+        import psutil
+
+        self.me, self.interval = psutil.Process(), interval
+        self.total = self.main = self.worker = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        import psutil
+
+        while not self._stop.is_set():
+            try:
+                main = self.me.memory_info().rss
+                kids = []
+                for c in self.me.children(recursive=True):
+                    try:
+                        kids.append(c.memory_info().rss)
+                    except psutil.Error:
+                        pass
+            except psutil.Error:
+                continue
+            self.main = max(self.main, main)
+            self.worker = max([self.worker, *kids])
+            self.total = max(self.total, main + sum(kids))
+            self._stop.wait(self.interval)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+    def as_dict(self) -> dict:
+        return {"sampled_total_peak_mb": self.total / 2**20,
+                "sampled_main_peak_mb": self.main / 2**20,
+                "sampled_worker_peak_mb": self.worker / 2**20}
+
+
 # ----------------------------------------------------------------------------- one point each
 def gen_frames(n_frames: int, tmp: Path, n_vertices: int = 2000, grid: int = 256) -> dict:
     """Write the frames sweep's synthetic movie (run in its own process: the movie's run is
@@ -111,7 +160,9 @@ def point_frames(toml: str, workers: int) -> dict:
     from tissuecarto.config import load_config
 
     cfg = load_config(toml)
-    return dict(_run_stages(cfg, workers), frames=len(cfg.times), workers=workers)
+    with TreeMemory() as mem:
+        out = dict(_run_stages(cfg, workers), frames=len(cfg.times), workers=workers)
+    return dict(out, **mem.as_dict())
 
 
 def _shell_chunk(shape, box) -> np.ndarray:
@@ -253,7 +304,9 @@ def point_bigmovie(toml: str, workers: int) -> dict:
     from tissuecarto.config import load_config
 
     cfg = load_config(toml)
-    out = dict(_run_stages(cfg, workers), frames=len(cfg.times), workers=workers)
+    with TreeMemory() as mem:
+        out = dict(_run_stages(cfg, workers), frames=len(cfg.times), workers=workers)
+    out.update(mem.as_dict())
     mv = cfg.output / "movie.tif"
     out["movie_tif_gb"] = mv.stat().st_size / 2**30 if mv.exists() else None
     return out
@@ -447,9 +500,12 @@ def plot(results: dict, out: Path) -> None:
             if all(key in r for r in fr):
                 ax.plot(n, [r[key] / r["frames"] for r in fr], "o-", label=lab)
         ax.legend(fontsize=7)
-        axm.plot(n, [r["peak_rss_mb"] for r in fr], "o-", label="main process")
-        if any(r["children_peak_rss_mb"] > 0 for r in fr):
-            axm.plot(n, [r["children_peak_rss_mb"] for r in fr], "s--", label="largest worker")
+        axm.plot(n, [r.get("sampled_main_peak_mb", r["peak_rss_mb"]) for r in fr], "o-",
+                 label="main process")
+        if any(r.get("sampled_worker_peak_mb", 0) > 0 for r in fr):
+            axm.plot(n, [r["sampled_worker_peak_mb"] for r in fr], "s--", label="largest worker")
+            axm.plot(n, [r["sampled_total_peak_mb"] for r in fr], "^:", label="all together")
+        axm.legend(fontsize=7)
     ax.set(title="movie: s per frame vs frames (wall, per stage)", xlabel="frames",
            ylabel="s / frame")
     axm.set(title="movie: peak RSS vs frames", xlabel="frames", ylabel="MB")
@@ -570,9 +626,11 @@ def main(argv=None) -> int:
                     _save(results)
                     print(f"frames {n} (workers {r['workers']}): per frame "
                           + ", ".join(f"{k} {r[k + '_s'] / n:.3f} s" for k in STAGES)
-                          + f"; total {r['total_s']:.1f} s, peak RSS {r['peak_rss_mb']:.0f} MB, "
-                          f"workers' peak {r['children_peak_rss_mb']:.0f} MB (load "
-                          f"{r['load']})", flush=True)
+                          + f"; total {r['total_s']:.1f} s, peak RSS {r['peak_rss_mb']:.0f} MB; "
+                          f"sampled: main {r['sampled_main_peak_mb']:.0f} MB, largest worker "
+                          f"{r['sampled_worker_peak_mb']:.0f} MB, all "
+                          f"{r['sampled_total_peak_mb']:.0f} MB (load {r['load']})",
+                          flush=True)
         if len(results.get("frames", [])) >= 2:
             fr = results["frames"]
             nn = np.array([r["frames"] for r in fr], float)
@@ -635,14 +693,15 @@ def main(argv=None) -> int:
                          volume_gb=float(np.prod(shape)) * 2 / 2**30)
                 results["bigmovie"].append(r)
                 _save(results)
-                bound = r["peak_rss_mb"] + r["workers"] * r["children_peak_rss_mb"]
                 print(f"big movie: {r['frames']} frames of {shape} uint16 "
                       f"({r['volume_gb']:.2f} GB each; {args.big_distinct} distinct files, "
                       f"{r['disk_gb']:.1f} GB on disk), --workers {r['workers']}: "
                       + ", ".join(f"{k} {r[k + '_s']:.1f} s" for k in STAGES)
-                      + f"; total {r['total_s']:.0f} s; peak RSS main {r['peak_rss_mb']:.0f} MB, "
-                      f"largest worker {r['children_peak_rss_mb']:.0f} MB, main + workers x "
-                      f"largest {bound:.0f} MB; movie.tif {r['movie_tif_gb']:.2f} GB (load "
+                      + f"; total {r['total_s']:.0f} s; peak resident memory (sampled every "
+                      f"0.1 s) of main + workers {r['sampled_total_peak_mb']:.0f} MB, main "
+                      f"{r['sampled_main_peak_mb']:.0f} MB, largest worker "
+                      f"{r['sampled_worker_peak_mb']:.0f} MB (ru_maxrss main "
+                      f"{r['peak_rss_mb']:.0f} MB); movie.tif {r['movie_tif_gb']:.2f} GB (load "
                       f"{r['load']})", flush=True)
             shutil.rmtree(d, ignore_errors=True)
         if "dask" in axes:

@@ -197,3 +197,26 @@ def test_streamed_movie_equals_stacked_arrays(tmp_path):
     with pytest.raises(ValueError, match="frame 1"):
         RunFolder(tmp_path / "c").create().write_movie(
             [stack[0], stack[0][:, :, :5]], offsets=[-2, 0, 2], hash="h")
+
+
+def test_preflight_reads_no_volume_data(tmp_path, monkeypatch):
+    """Checking a movie opens each volume lazily and reads no voxel of it."""
+    from tissuecarto.io import volumes
+
+    cfg = _write_movie(tmp_path / "m", 3)
+    calls, reads = [], []
+    real_read, real_get = volumes.read_volume, volumes.LazyArray.__getitem__
+
+    def read_volume(*args, **kwargs):
+        calls.append(kwargs.get("lazy", False))
+        return real_read(*args, **kwargs)
+
+    def getitem(self, key):
+        reads.append(key)
+        return real_get(self, key)
+
+    monkeypatch.setattr(volumes, "read_volume", read_volume)
+    monkeypatch.setattr(volumes.LazyArray, "__getitem__", getitem)
+    monkeypatch.setattr(volumes.LazyArray, "__array__", lambda *a, **k: reads.append("all"))
+    pre = movie.preflight(cfg)
+    assert len(pre.frames) == 3 and calls == [True] * 3 and reads == []

@@ -186,7 +186,7 @@ def preflight(cfg: MovieConfig) -> Preflight:
     """Check everything that can be checked before work starts; raise one clear error.
 
     Reads every mesh (one at a time: none is kept) and keyframe, opens every volume lazily
-    (shape, voxel size, channels), and checks that keyframes carry a UV map, that each mesh
+    (its header alone: shape, voxel size, channels), and checks that keyframes carry a UV map, that each mesh
     overlaps its volume (its bounding box in µm against the volume's extent) and that the
     requested channels exist. Lists the defects of every mesh (unused or duplicate vertices,
     winding opposite to the keyframe's, ...: :func:`frame_defects`); the engine handles them.
@@ -199,7 +199,7 @@ def preflight(cfg: MovieConfig) -> Preflight:
     frames = []
     defects = keyframe_defects(keyframes)
     for t, mp, ip in zip(cfg.times, cfg.meshes, cfg.images):
-        vol = read_volume(ip, axes=cfg.axes, voxel_size=cfg.voxel_size)
+        vol = read_volume(ip, axes=cfg.axes, voxel_size=cfg.voxel_size, lazy=True)
         mesh = meshes[t]
         _check_overlap(t, "mesh", mesh, mp, ip, vol)
         if p := frame_defects(mesh, keyframes[sources[t][0]]):
