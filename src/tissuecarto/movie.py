@@ -27,6 +27,13 @@ started from, projection parameters). A re-run skips frames whose outputs exist 
 hash; ``force`` redoes them. Files are written atomically (temporary file, then rename): an
 interrupted run leaves no half-written file and keeps every frame already finished.
 
+Memory does not grow with the number of frames: :func:`plan` reads each mesh and opens each
+volume's header one at a time and keeps neither; the wrap stages keep their meshes on disk
+(:class:`tissuecarto.io.spill.WrapStore` in a temporary folder inside the run folder, removed
+at the end) with the last few in memory; executors build a task's arguments when a worker
+takes it (2 tasks in flight per worker); :func:`assemble` writes the movie a frame at a time;
+the report reads only the frames it shows.
+
 The run folder
 --------------
 The output folder's layout (run.json, meshes/, projections/, movie.tif, movie.ome.zarr,
