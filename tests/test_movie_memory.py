@@ -122,6 +122,10 @@ def test_wrap_store_reads_reports_without_meshes(tmp_path):
     w[3] = (np.arange(6.0), {"x": 1})
     (tmp_path / "w" / "3.pickle").unlink()  # the report does not need the mesh file
     assert w.report(3) == {"x": 1} and 3 in w and list(w) == [3]
+    w.set_report(3, {"x": 2})
+    assert w.report(3) == {"x": 2}
+    with pytest.raises(KeyError):
+        w.set_report(4, {})
     with pytest.raises(FileNotFoundError):
         w.mesh(3)
 

@@ -358,7 +358,7 @@ def wrap(state: MovieState) -> MovieState:
             rep = dict(rep, rotation_neighbour_hash=state.wrap_hash[n])
         rep = jsonable(dict(rep, t=t, keyframe=f.keyframe, source=f.source))
         state.files.write_wrap(t, mesh, rep, state.wrap_hash[t])
-        state.engine.result[t] = (mesh, rep)
+        state.engine.result.set_report(t, rep)  # the mesh is stored already
         state.done["wrap"].append(t)
         if state.bar is not None:
             state.bar.update(1)

@@ -152,6 +152,12 @@ class WrapStore(MutableMapping):
         """Frame ``t``'s report, without reading its mesh."""
         return self.reports[t]
 
+    def set_report(self, t, report: dict) -> None:
+        """Replace frame ``t``'s report, keeping its mesh (not written again)."""
+        if t not in self.reports:
+            raise KeyError(t)
+        self.reports[t] = report
+
     def pop(self, t, *default):
         if t not in self.reports and default:
             return default[0]
