@@ -5,10 +5,13 @@ faces; the embedded 5k-vertex copy when ../shared is absent) gets a cylindrical 
 seam (``tissuecarto.uv.cylindrical_uv``) and is written with ``write_mesh`` (shortest digits
 that read back bit-exactly). Prints the median wall-clock and CPU time of ``read_mesh`` and
 ``write_mesh`` over repeats, for the file with UVs and for the original file without UVs, the
-targets (read <= 0.05 s, write <= 0.1 s), and, when the reference venv ($TISSUECARTO_REFVENV, /work/refvenv or /work/wt/ref-venv, with
-blender-tissue-cartography 0.0.5) exists, the reference's ``ObjMesh.read_obj`` on the same
-files and the ratios. The machine is shared: the load average is printed; compare runs made
-at low load.
+targets (read <= 0.05 s, write <= 0.1 s), and, when the reference venv
+($TISSUECARTO_REFVENV, /work/refvenv or /work/wt/ref-venv, with blender-tissue-cartography
+0.0.5) exists, the reference's ``ObjMesh.read_obj`` on the same files, side by side: a
+reference process stays up and each round reads the file once with ours, then once with the
+reference, so both see the same machine load. The ratios are of the medians (wall and CPU)
+and the median of the per-round ratios. The machine is shared: the load average is printed
+before and after.
 
 Run:  .venv/bin/python benchmarks/bench_obj_io.py [--repeats 15] [--no-reference]
 """
@@ -38,17 +41,56 @@ REFVENV = next((p for p in [Path(os.environ.get("TISSUECARTO_REFVENV", "/nonexis
                             Path("/work/wt/ref-venv/bin/python")] if p.is_file()),
                Path("/work/refvenv/bin/python"))
 
-REF_SCRIPT = r"""
-import sys, time, statistics
+# reads the file named on each stdin line, answers "T wall cpu" (seconds)
+REF_WORKER = r"""
+import sys, time
 from blender_tissue_cartography import mesh as tcmesh
-for path in sys.argv[2:]:
-    ts = []
-    for _ in range(int(sys.argv[1])):
-        t = time.perf_counter()
-        m = tcmesh.ObjMesh.read_obj(path)
-        ts.append(time.perf_counter() - t)
-    print(path, statistics.median(ts), min(ts), len(m.vertices), len(m.faces))
+print("READY", flush=True)
+for line in sys.stdin:
+    t, c = time.perf_counter(), time.process_time()
+    tcmesh.ObjMesh.read_obj(line.strip())
+    print("T", time.perf_counter() - t, time.process_time() - c, flush=True)
 """
+
+
+def side_by_side(paths, rounds: int) -> dict | None:
+    """Per path: (our wall, our CPU, reference wall, reference CPU) lists, one entry a round,
+    ours and the reference's read alternating (after one warm-up read each)."""
+    proc = subprocess.Popen([str(REFVENV), "-c", REF_WORKER], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+
+    def ref_read(p) -> tuple[float, float]:
+        proc.stdin.write(f"{p}\n")
+        proc.stdin.flush()
+        while True:
+            line = proc.stdout.readline()
+            if not line:
+                raise RuntimeError("reference worker died")
+            if line.startswith("T "):
+                return float(line.split()[1]), float(line.split()[2])
+
+    try:
+        if not proc.stdout.readline().startswith("READY"):
+            raise RuntimeError("reference worker did not start")
+        out = {p: ([], [], [], []) for p in paths}
+        for p in paths:
+            read_mesh(p)
+            ref_read(p)
+        for _ in range(rounds):
+            for p in paths:
+                t, c = time.perf_counter(), time.process_time()
+                read_mesh(p)
+                w_ours, c_ours = time.perf_counter() - t, time.process_time() - c
+                w_ref, c_ref = ref_read(p)
+                for lst, x in zip(out[p], (w_ours, c_ours, w_ref, c_ref)):
+                    lst.append(x)
+        return out
+    except (RuntimeError, OSError) as exc:
+        print("reference failed:", exc)
+        return None
+    finally:
+        proc.kill()
+        proc.wait()
 
 
 def timed(fn, repeats: int) -> tuple[float, float, float]:
@@ -111,23 +153,20 @@ def main() -> int:
         if args.no_reference or not REFVENV.exists():
             print("reference: skipped" + ("" if args.no_reference else f" ({REFVENV} absent)"))
             return 0
-        res = subprocess.run([str(REFVENV), "-c", REF_SCRIPT, str(max(3, args.repeats // 3)),
-                              str(uv_path), str(plain_path)], check=False, capture_output=True,
-                             text=True,
-                             timeout=900)
-        if res.returncode != 0:
-            print("reference failed:", res.stderr.strip().splitlines()[-1:])
+        res = side_by_side([uv_path, plain_path], max(5, args.repeats))
+        if res is None:
             return 0
-        ref = {}
-        for line in res.stdout.strip().splitlines():
-            p, t, lo = line.split()[:3]
-            ref[p] = (float(t), float(lo))
-        print(f"{'reference ObjMesh.read_obj':28s} {'median wall':>12s} {'min wall':>10s}"
-              "  ratio ref/ours (median, min)")
-        for label, p, ours in (("with UVs", uv_path, r_uv), ("without UVs", plain_path, r_plain)):
-            t, lo = ref[str(p)]
-            print(f"  {label:26s} {t * 1e3:9.1f} ms {lo * 1e3:7.1f} ms  {t / ours[0]:6.1f}x "
-                  f"{lo / ours[2]:6.1f}x")
+        med = statistics.median
+        print(f"side by side, {len(res[uv_path][0])} alternating rounds (load average now "
+              f"{os.getloadavg()[0]:.2f}):")
+        print(f"  {'file':12s} {'ours wall':>10s} {'ours CPU':>9s} {'ref wall':>9s} "
+              f"{'ref CPU':>9s}   ratio ref/ours: wall, CPU, median of per-round (wall)")
+        for label, p in (("with UVs", uv_path), ("without UVs", plain_path)):
+            wo, co, wr, cr = res[p]
+            paired = med([r / o for r, o in zip(wr, wo)])
+            print(f"  {label:12s} {med(wo) * 1e3:7.1f} ms {med(co) * 1e3:6.1f} ms "
+                  f"{med(wr) * 1e3:6.1f} ms {med(cr) * 1e3:6.1f} ms   {med(wr) / med(wo):5.1f}x "
+                  f"{med(cr) / med(co):5.1f}x {paired:5.1f}x")
     return 0
 
 
