@@ -85,7 +85,6 @@ except ImportError:  # pragma: no cover - fastnumbers is a core dependency
     _try_array = None
 
 _WS_TABLE = bytes.maketrans(b"\r\t\v\f", b"    ")
-_FLOAT_CHARS = b"0123456789.+-eE \n"
 _INT_CHARS = b"0123456789-/ \n"
 _MAX_RUNS = 100_000  # separate runs of lines of one kind joined before parsing
 _MAX_OTHER = 10_000  # header/material lines checked one by one
@@ -102,20 +101,25 @@ def _parse_fast(data: bytes):
     """
     if len(data) == 0:
         raise _Fallback
-    if b"\r" in data or b"\t" in data or b"\v" in data or b"\f" in data:
-        data = data.translate(_WS_TABLE)
     if not data.endswith(b"\n"):
         data = data + b"\n"
     b = np.frombuffer(data, dtype=np.uint8)
     nl = np.flatnonzero(b == _NL)
+    if np.count_nonzero(b < _SPACE) != len(nl):  # CR, tabs, other control bytes
+        data = data.translate(_WS_TABLE)
+        b = np.frombuffer(data, dtype=np.uint8)
     starts = np.empty_like(nl)
     starts[0] = 0
     starts[1:] = nl[:-1] + 1
     lengths = nl - starts
     last = len(b) - 1
+    # the first three bytes of each line; past its end they are its newline or the next
+    # line's first byte, which the tests below never mistake for a keyword (each test needs
+    # the bytes before it to be letters of that keyword, and an empty line's first byte is
+    # its newline)
     c0 = b[starts]
-    c1 = np.where(lengths > 1, b[np.minimum(starts + 1, last)], _NL)
-    c2 = np.where(lengths > 2, b[np.minimum(starts + 2, last)], _NL)
+    c1 = b[np.minimum(starts + 1, last)]
+    c2 = b[np.minimum(starts + 2, last)]
     kind = np.full(len(starts), _OTHER, dtype=np.int8)
     sp1 = (c1 == _SPACE) | (c1 == _NL)
     kind[lengths == 0] = _EMPTY
@@ -182,7 +186,6 @@ def _block(data: bytes, starts, nl, idx) -> tuple[bytes, int]:
 
 _KEYWORD_BLANK = bytes.maketrans(b"vtnf/", b"     ")
 _F_BLANK = bytes.maketrans(b"f", b" ")
-_DIGITS_F = b"0123456789.+-eE"
 _DIGITS_I = b"0123456789-"
 
 
@@ -195,28 +198,23 @@ def _tokens_per_line(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return tok_e, np.diff(np.searchsorted(tok_s, line_end), prepend=0)
 
 
-def _keyword_only_at_line_starts(blk: bytes, key: bytes, n_lines: int) -> bool:
-    return all(blk.count(bytes([ch])) == n_lines * key.count(bytes([ch])) for ch in set(key))
-
-
 def _float_block(block: tuple[bytes, int], key: bytes, allowed_cols) -> np.ndarray:
     blk, n = block
     cols = len(blk[:blk.find(b"\n")].split()) - 1
     if cols not in allowed_cols:
         raise _Fallback
-    # the characters left when the number characters are deleted: for canonical files a fixed
-    # pattern per line; one pass in C checks the character set and the layout together
-    if blk.translate(None, _DIGITS_F) != (key + b" " * cols + b"\n") * n:
-        if blk.translate(None, _FLOAT_CHARS + key) or not _keyword_only_at_line_starts(blk, key, n):
-            raise _Fallback  # nan, inf, inline comments, odd characters: the line parser decides
-        _, per_line = _tokens_per_line(np.frombuffer(blk.translate(_KEYWORD_BLANK), np.uint8))
-        if np.any(per_line != cols):
-            raise _Fallback
-    # every line is now "key x y ...": drop the keyword tokens and parse the rest at once
+    # every line starts with the keyword (the line classification); the lines are in the
+    # layout "key x1 .. xcols" when the token count fits and every (cols + 1)-th token is the
+    # keyword: the keyword is no number, so no line can have another number of tokens
     toks = blk.split()
     if len(toks) != n * (cols + 1):
         raise _Fallback
+    keys = toks[::cols + 1]
+    if keys.count(key) != n:
+        raise _Fallback
     del toks[::cols + 1]
+    # the number parser accepts exactly the decimal grammar of the line parser, plus nan and
+    # inf, which the validation after both parsers reports with their line
     return _parse_floats(toks).reshape(n, cols)
 
 
@@ -276,23 +274,26 @@ def _face_block(block: tuple[bytes, int], before, nv: int, nvt: int, nvn: int):
     total = 3 * n if corners is None else int(corners.sum())
     if vals.size != total * fields:
         raise _Fallback
-    vals = vals.reshape(total, fields)
-    if np.any(vals == 0):
-        raise _Fallback
+    # one row per index kind (vertex, texture, normal), contiguous
+    idx = np.subtract(vals.reshape(total, fields).T, 1, out=np.empty((fields, total), np.int64))
+    low = idx.min(axis=1)
+    if np.any(low == -1) or (low.min() < -1 and np.any(idx == -1)):
+        raise _Fallback  # index 0
     line_of_corner = None
 
-    def resolve(col, k, count):
+    def resolve(row, k, count):
         nonlocal line_of_corner
-        raw = vals[:, col]
-        idx = raw - 1
-        if raw.min() < 0:
+        ix = idx[row]
+        if low[row] < 0:  # relative indices
             if line_of_corner is None:
                 line_of_corner = (np.repeat(np.arange(n), 3) if corners is None
                                   else np.repeat(np.arange(n), corners))
-            idx = np.where(raw > 0, raw - 1, before(k)[line_of_corner] + raw)
-        if idx.min() < 0 or idx.max() >= count:
+            ix = np.where(ix >= 0, ix, before(k)[line_of_corner] + ix + 1)
+            if ix.min() < 0:
+                raise _Fallback
+        if ix.max() >= count:
             raise _Fallback
-        return idx
+        return ix
 
     vi = resolve(0, _V, nv)
     ti = ni = None
