@@ -3,12 +3,17 @@
 The full-resolution midgut mesh (../shared/data/midgut/mesh_01.obj, ~20k vertices; the
 embedded 5k-vertex copy when ../shared is absent) with a cylindrical UV map, scaled so that it
 fills a 500-voxel-long float32 volume of (z, y, x) = (300, 500, 300) voxels of 1 µm.
-Prints the median wall time of ``project`` (and of its rasterization part) over repeats, the
-peak memory measured by tracemalloc against the budget "volume + 4x the output arrays", and,
-when the reference venv ($TISSUECARTO_REFVENV, /work/refvenv or /work/wt/ref-venv, with blender-tissue-cartography) exists, the time of the
-reference's ``create_cartographic_projections`` on the same mesh and volume, and the ratio.
+Prints the median wall and CPU time of rasterization + ``project`` (and of the rasterization
+part) with the default threads and with one thread, the peak memory measured by tracemalloc
+against the budget "volume + 4x the output arrays", and, when the reference venv
+($TISSUECARTO_REFVENV, /work/refvenv or /work/wt/ref-venv, with blender-tissue-cartography)
+exists, the reference's ``create_cartographic_projections`` on the same mesh and volume side
+by side: a reference process stays up, and each round runs ours (default threads, then one
+thread) and then the reference once, so both see the same machine load. Ratios are of the
+medians (wall and CPU) and the median of the per-round ratios.
 
-Run:  .venv/bin/python benchmarks/bench_projection.py [--repeats 5] [--no-reference]
+Run:  .venv/bin/python benchmarks/bench_projection.py [--repeats 5] [--ref-rounds 3]
+      [--no-reference]
 """
 
 from __future__ import annotations
@@ -43,18 +48,24 @@ SHAPE = (300, 500, 300)
 OFFSETS = (-2.0, -1.0, 0.0, 1.0, 2.0)
 GRID = 1024
 
-REF_SCRIPT = r"""
+# loads the mesh and volume once; runs the projection for each stdin line and answers
+# "T wall cpu" (seconds); the first run also saves layer 2 (offset 0) for the comparison
+REF_WORKER = r"""
 import sys, time, numpy as np
 from blender_tissue_cartography import mesh as tcmesh, interpolation as tcinterp
 mesh = tcmesh.ObjMesh.read_obj(sys.argv[1])
-image = np.load(sys.argv[2], mmap_mode="r")[None]
-image = np.ascontiguousarray(image)
-t = time.perf_counter()
-data, pos, nrm = tcinterp.create_cartographic_projections(
-    image, mesh, resolution=np.array([1.0, 1.0, 1.0]), normal_offsets=np.array(%s),
-    uv_grid_steps=%d)
-print("REFTIME", time.perf_counter() - t)
-np.save(sys.argv[3], data[0, 2])
+image = np.ascontiguousarray(np.load(sys.argv[2], mmap_mode="r")[None])
+print("READY", flush=True)
+saved = False
+for line in sys.stdin:
+    t, c = time.perf_counter(), time.process_time()
+    data, pos, nrm = tcinterp.create_cartographic_projections(
+        image, mesh, resolution=np.array([1.0, 1.0, 1.0]), normal_offsets=np.array(%s),
+        uv_grid_steps=%d)
+    print("T", time.perf_counter() - t, time.process_time() - c, flush=True)
+    if not saved:
+        np.save(sys.argv[3], data[0, 2])
+        saved = True
 """
 
 
@@ -77,23 +88,18 @@ def build_inputs():
     return uv_mesh, Volume(data, voxel_size=(1.0, 1.0, 1.0), name="random")
 
 
-def timed_project(mesh, vol, repeats, workers=None):
-    """Median wall time of rasterization + projection, of the rasterization alone, all wall
-    times, and the median CPU time of the process (all threads)."""
-    times, raster_times, cpu = [], [], []
-    for _ in range(repeats):
-        c0 = time.process_time()
-        t0 = time.perf_counter()
-        r = rasterize_uv(mesh, GRID, workers=workers)
-        t1 = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FlippedUVWarning)
-            project(mesh, vol, offsets=OFFSETS, grid=GRID, raster=r, workers=workers)
-        t2 = time.perf_counter()
-        cpu.append(time.process_time() - c0)
-        raster_times.append(t1 - t0)
-        times.append(t2 - t0)
-    return statistics.median(times), statistics.median(raster_times), times, statistics.median(cpu)
+def timed_project(mesh, vol, workers=None) -> tuple[float, float, float]:
+    """Wall time of rasterization + projection, of the rasterization alone, and the CPU time
+    of the process (all threads), one run."""
+    c0 = time.process_time()
+    t0 = time.perf_counter()
+    r = rasterize_uv(mesh, GRID, workers=workers)
+    t1 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FlippedUVWarning)
+        project(mesh, vol, offsets=OFFSETS, grid=GRID, raster=r, workers=workers)
+    t2 = time.perf_counter()
+    return t2 - t0, t1 - t0, time.process_time() - c0
 
 
 def peak_memory(mesh, vol):
@@ -108,32 +114,56 @@ def peak_memory(mesh, vol):
     return peak - base, out_bytes, proj
 
 
-def run_reference(mesh, vol, ours):
-    with tempfile.TemporaryDirectory() as tmp:
-        obj = Path(tmp) / "mesh.obj"
-        npy = Path(tmp) / "vol.npy"
-        res = Path(tmp) / "ref.npy"
+class Reference:
+    """The reference implementation in its own venv, kept running between rounds."""
+
+    def __init__(self, mesh, vol, tmp: Path):
+        obj = tmp / "mesh.obj"
+        npy = tmp / "vol.npy"
+        self.res = tmp / "ref.npy"
         # the reference needs vn normals in the OBJ: write our vertex normals per corner
         write_mesh(mesh.replace(normals=mesh.vertex_normals, normal_faces=mesh.faces), obj)
         np.save(npy, vol.data[0])
-        script = REF_SCRIPT % (list(OFFSETS), GRID)
-        proc = subprocess.run([str(REFVENV), "-c", script, str(obj), str(npy), str(res)],
-                              check=False, capture_output=True, text=True, timeout=3000)
-        line = [s for s in proc.stdout.splitlines() if s.startswith("REFTIME")]
-        if proc.returncode != 0 or not line:
-            print("reference failed:", proc.stderr.strip().splitlines()[-3:])
-            return None
-        ref_layer = np.load(res)
+        script = REF_WORKER % (list(OFFSETS), GRID)
+        self.proc = subprocess.Popen([str(REFVENV), "-c", script, str(obj), str(npy),
+                                      str(self.res)], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                     text=True)
+        if not self._line().startswith("READY"):
+            raise RuntimeError("reference worker did not start")
+
+    def _line(self) -> str:
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError("reference worker died")
+        return line
+
+    def run(self) -> tuple[float, float]:
+        """Wall and CPU seconds of one ``create_cartographic_projections``."""
+        self.proc.stdin.write("run\n")
+        self.proc.stdin.flush()
+        while True:
+            line = self._line()
+            if line.startswith("T "):
+                return float(line.split()[1]), float(line.split()[2])
+
+    def compare(self, ours) -> None:
+        ref_layer = np.load(self.res)
         both = np.isfinite(ref_layer) & np.isfinite(ours.data[0, 2])
         diff = np.abs(ref_layer[both] - ours.data[0, 2][both])
         print(f"reference layer 0 vs ours: {both.sum()} pixels valid in both, "
               f"median |diff| {np.median(diff):.2e}, p99 {np.quantile(diff, 0.99):.2e}")
-        return float(line[0].split()[1])
+
+    def close(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=5, help="rounds of our runs")
+    ap.add_argument("--ref-rounds", type=int, default=3,
+                    help="of those rounds, how many also run the reference")
     ap.add_argument("--no-reference", action="store_true")
     args = ap.parse_args(argv)
     print(f"load average: {os.getloadavg()[0]:.2f} (machine has {os.cpu_count()} cores)")
@@ -143,29 +173,55 @@ def main(argv=None) -> int:
     with warnings.catch_warnings():  # warm-up (imports, caches)
         warnings.simplefilter("ignore", FlippedUVWarning)
         project(mesh, vol, offsets=OFFSETS, grid=256)
-    for workers in (None, 1):
-        med, med_r, times, cpu = timed_project(mesh, vol, args.repeats, workers)
-        label = "default threads" if workers is None else "1 thread"
-        print(f"project grid {GRID}, {len(OFFSETS)} layers, 1 channel ({label}): median "
-              f"{med:.3f} s wall (rasterization {med_r:.3f} s), CPU {cpu:.3f} s, over "
-              f"{args.repeats} runs [{', '.join(f'{t:.3f}' for t in times)}]; target <= 0.5 s")
-        if workers is None:
-            med_default = med
-        print(f"  load average now {os.getloadavg()[0]:.2f}")
-    med = med_default
-    extra, out_bytes, proj = peak_memory(mesh, vol)
-    budget = 4 * out_bytes
-    print(f"peak memory above the volume: {extra / 2**20:.1f} MiB; outputs {out_bytes / 2**20:.1f} "
-          f"MiB; budget 4x outputs = {budget / 2**20:.1f} MiB -> "
-          f"{'OK' if extra <= budget else 'OVER'} (peak / outputs = {extra / out_bytes:.2f})")
-    print(f"covered pixels: {int(proj.mask.sum())} of {GRID * GRID}")
-    if not args.no_reference and REFVENV.is_file():
-        ref = run_reference(mesh, vol, proj)
-        if ref is not None:
-            print(f"reference create_cartographic_projections: {ref:.2f} s (one run); "
-                  f"ratio reference / ours = {ref / med:.1f}x")
-    elif not args.no_reference:
+    use_ref = not args.no_reference and REFVENV.is_file() and args.ref_rounds > 0
+    if not args.no_reference and not REFVENV.is_file():
         print(f"reference venv {REFVENV} not found; skipping the side-by-side run")
+    runs = {None: [], 1: []}  # workers -> [(wall, raster wall, cpu)]
+    ref_runs = []  # (wall, cpu, our default-thread wall and cpu of the same round)
+    with tempfile.TemporaryDirectory() as tmp:
+        ref = None
+        if use_ref:
+            try:
+                ref = Reference(mesh, vol, Path(tmp))
+            except (RuntimeError, OSError) as exc:
+                print("reference failed:", exc)
+        try:
+            for k in range(args.repeats):
+                for workers in (None, 1):
+                    runs[workers].append(timed_project(mesh, vol, workers))
+                if ref is not None and k < args.ref_rounds:
+                    ref_runs.append(ref.run() + runs[None][-1][::2])
+        except RuntimeError as exc:
+            print("reference failed:", exc)
+            ref_runs = ref_runs[:0]
+        med = statistics.median
+        for workers, rs in runs.items():
+            label = "default threads" if workers is None else "1 thread"
+            print(f"project grid {GRID}, {len(OFFSETS)} layers, 1 channel ({label}): median "
+                  f"{med(r[0] for r in rs):.3f} s wall (rasterization "
+                  f"{med(r[1] for r in rs):.3f} s), CPU {med(r[2] for r in rs):.3f} s, over "
+                  f"{len(rs)} runs [{', '.join(f'{r[0]:.3f}' for r in rs)}]; target <= 0.5 s")
+        print(f"  load average now {os.getloadavg()[0]:.2f}")
+        extra, out_bytes, proj = peak_memory(mesh, vol)
+        budget = 4 * out_bytes
+        print(f"peak memory above the volume: {extra / 2**20:.1f} MiB; outputs "
+              f"{out_bytes / 2**20:.1f} MiB; budget 4x outputs = {budget / 2**20:.1f} MiB -> "
+              f"{'OK' if extra <= budget else 'OVER'} (peak / outputs = {extra / out_bytes:.2f})")
+        print(f"covered pixels: {int(proj.mask.sum())} of {GRID * GRID}")
+        if ref is not None:
+            if ref_runs:
+                ref.compare(proj)
+                rw, rc = med(r[0] for r in ref_runs), med(r[1] for r in ref_runs)
+                ow = med(r[0] for r in runs[None])
+                oc = med(r[2] for r in runs[None])
+                paired = med(r[0] / r[2] for r in ref_runs)
+                print(f"reference create_cartographic_projections, {len(ref_runs)} runs side by "
+                      f"side: median {rw:.2f} s wall, {rc:.2f} s CPU "
+                      f"[{', '.join(f'{r[0]:.2f}' for r in ref_runs)}]")
+                print(f"ratio reference / ours (default threads): wall {rw / ow:.1f}x, CPU "
+                      f"{rc / oc:.1f}x, median per round (wall) {paired:.1f}x; load average "
+                      f"now {os.getloadavg()[0]:.2f}")
+            ref.close()
     return 0
 
 
