@@ -212,17 +212,22 @@ def _scanline_spans(r0, r1, r2, c0, c1, c2, valid, n1: int):
     cmin = np.full(len(sf), np.inf)
     cmax = np.full(len(sf), -np.inf)
     for ra, rb, ca, cb in ((r0, r1, c0, c1), (r1, r2, c1, c2), (r2, r0, c2, c0)):
-        ra, rb, ca, cb = ra[sf], rb[sf], ca[sf], cb[sf]
-        hit = (y >= np.minimum(ra, rb) - eps) & (y <= np.maximum(ra, rb) + eps)
+        # per face first, then per (face, row) only the gathers and the crossing
         dr = rb - ra
         flat = np.abs(dr) <= 1e-12
+        lo_r = np.minimum(ra, rb) - eps
+        hi_r = np.maximum(ra, rb) + eps
+        dc = cb - ca
+        hit = (y >= lo_r[sf]) & (y <= hi_r[sf])
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.clip(np.where(flat, 0.0, (y - ra) / np.where(flat, 1.0, dr)), 0.0, 1.0)
-        x = ca + t * (cb - ca)
-        lo = np.where(flat, np.minimum(ca, cb), x)
-        hi = np.where(flat, np.maximum(ca, cb), x)
-        np.minimum(cmin, np.where(hit, lo, np.inf), out=cmin)
-        np.maximum(cmax, np.where(hit, hi, -np.inf), out=cmax)
+            t = np.clip((y - ra[sf]) / np.where(flat, 1.0, dr)[sf], 0.0, 1.0)
+        x = ca[sf] + t * dc[sf]
+        np.minimum(cmin, x, out=cmin, where=hit)
+        np.maximum(cmax, x, out=cmax, where=hit)
+        if flat.any():  # a horizontal edge on its row: all of it (its crossing lies inside)
+            f = np.flatnonzero(flat[sf] & hit)
+            np.minimum.at(cmin, f, np.minimum(ca, cb)[sf[f]])
+            np.maximum.at(cmax, f, np.maximum(ca, cb)[sf[f]])
     ok = np.isfinite(cmin)
     cl = np.clip(np.ceil(np.where(ok, cmin, 0.0) - eps), 0, n1).astype(np.int64)
     cr = np.clip(np.floor(np.where(ok, cmax, -1.0) + eps), -1, n1).astype(np.int64)
@@ -321,7 +326,7 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0,
     total = int(starts[-1])
     pix = np.empty(total, dtype=np.int64)
     fac = np.empty(total, dtype=np.int64)
-    bar = np.empty((total, 3))
+    bar = np.empty((3, total))  # rows: one barycentric coordinate each
     sco = np.empty(total)
 
     def spans_to_pixels(i: int) -> None:
@@ -337,14 +342,15 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0,
         local = np.arange(sizes[i], dtype=np.int64) - np.repeat(np.cumsum(width) - width, width)
         col = np.repeat(col0, width) + local
         cf = col.astype(np.float64)
-        l0 = np.repeat(a0, width) + np.repeat(b0, width) * cf
-        l1 = np.repeat(a1, width) + np.repeat(b1, width) * cf
-        l2 = 1.0 - l0 - l1
+        l0, l1, l2 = bar[0, out], bar[1, out], bar[2, out]  # written in place
+        np.multiply(np.repeat(b0, width), cf, out=l0)
+        l0 += np.repeat(a0, width)
+        np.multiply(np.repeat(b1, width), cf, out=l1)
+        l1 += np.repeat(a1, width)
+        np.subtract(1.0, l0, out=l2)
+        l2 -= l1
         np.add(np.repeat(row * grid, width), col, out=pix[out])
         fac[out] = np.repeat(sf, width)
-        bar[out, 0] = l0
-        bar[out, 1] = l1
-        bar[out, 2] = l2
         np.minimum(np.minimum(l0, l1), l2, out=sco[out])
 
     for _ in _map(spans_to_pixels, list(range(len(chunks))), workers):
@@ -357,16 +363,19 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0,
     multi = np.flatnonzero(~single)
     if len(multi):
         # deterministic: per pixel, the largest smallest-barycentric, then the lowest face
-        order = np.lexsort((fac[multi], -sco[multi], pix[multi]))
-        m_sorted = multi[order]
-        first = np.ones(len(m_sorted), dtype=bool)
-        first[1:] = pix[m_sorted[1:]] != pix[m_sorted[:-1]]
-        winners = m_sorted[first]
+        # (a face claims a pixel once, so that pair is unique)
+        mp = pix[multi]
+        best = np.full(grid * grid, -np.inf)
+        np.maximum.at(best, mp, sco[multi])
+        tied = multi[sco[multi] == best[mp]]
+        low = np.full(grid * grid, np.iinfo(np.int64).max)
+        np.minimum.at(low, pix[tied], fac[tied])
+        winners = tied[fac[tied] == low[pix[tied]]]
         owner[pix[winners]] = winners
     covered = np.flatnonzero(owner >= 0)
     sel = owner[covered]
     faces = copy_face[fac[sel]]
-    bary = bar[sel]
+    bary = bar[:, sel].T  # (p, 3), each coordinate contiguous (what the sampling reads)
     fix = np.flatnonzero(sco[sel] < 0)  # pixels within the edge tolerance: clamp
     if len(fix):
         b = np.clip(bary[fix], 0.0, 1.0)
