@@ -368,3 +368,18 @@ def test_parity_without_margin_is_subset(basics):
     assert np.all(np.isnan(p.positions[:, ~p.mask]))
     d = np.linalg.norm(p.positions[:, p.mask] - ref_pos[:, p.mask], axis=0)
     assert d.max() <= 1e-3
+
+
+def test_sample_trilinear_far_faces_inside_volume():
+    # every point inside, some exactly on the far faces (corner n - 2, fraction 1): the
+    # unmasked path gives map_coordinates' values there too
+    rng = np.random.default_rng(5)
+    vol = rng.random((5, 6, 7)).astype(np.float32)
+    coords = rng.uniform(0.0, 1.0, (3, 500)) * (np.array(vol.shape)[:, None] - 1)
+    coords[:, :4] = [[4, 0, 4, 2.5], [5, 5, 0, 5], [6, 6, 6, 6]]
+    got = sample_trilinear(vol, coords)
+    ref = ndimage.map_coordinates(vol, coords, order=1, mode="constant", cval=np.nan,
+                                  prefilter=False)
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+    np.testing.assert_allclose(got[:3], [vol[4, 5, 6], vol[0, 5, 6], vol[4, 0, 6]], atol=1e-6)

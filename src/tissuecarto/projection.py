@@ -618,44 +618,57 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
                     ndimage.spline_filter(np.asarray(vol.data[c], dtype=np.float32),
                                           order=order, output=np.float32)
                     for c in range(n_c)]
-    # per-face corner positions and normals side by side: one gather per pixel chunk
-    face_vals = np.ascontiguousarray(np.concatenate(
-        [mesh.vertices[mesh.faces].reshape(-1, 9), nvals[nfaces].reshape(-1, 9)], axis=1).T)
-    # (18, m): row 3k+d is coordinate d of corner k, positions then normals
+    # per-face corner positions (float64: blended exactly as the reference does, then rounded)
+    # and normals (float32, renormalized anyway): one gather of each per pixel chunk
+    face_pos = np.ascontiguousarray(mesh.vertices[mesh.faces].reshape(-1, 9).T)
+    face_nrm = np.ascontiguousarray(nvals[nfaces].reshape(-1, 9).T, dtype=np.float32)
+    # (9, m): row 3k+d is coordinate d of corner k
     shift = (-origin * inv_vs).astype(np.float32)
     scale = inv_vs.astype(np.float32)
+
+    def blend(vals: np.ndarray, b, out: np.ndarray, tmp: np.ndarray) -> None:
+        for d in range(3):  # x, y, z: a blend of the three corners per row
+            np.multiply(vals[d], b[0], out=out[d])
+            out[d] += np.multiply(vals[d + 3], b[1], out=tmp)
+            out[d] += np.multiply(vals[d + 6], b[2], out=tmp)
 
     def surface(sl: slice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pixels of chunk ``sl``, their positions (3, q) µm and unit normals (3, q), float32
         (also written into the position and normal images)."""
         pix = raster.pixels[sl]
-        b0, b1, b2 = np.ascontiguousarray(raster.bary[sl].T)
-        fv = face_vals.take(raster.faces[sl], axis=1)  # (18, q) contiguous rows
-        out = np.empty((6, len(pix)))
-        for d in range(6):  # x, y, z of the position, then of the normal: a blend per row
-            k = d if d < 3 else d + 6
-            np.multiply(fv[k], b0, out=out[d])
-            out[d] += fv[k + 3] * b1
-            out[d] += fv[k + 6] * b2
-        pn, nr = out[:3], out[3:]
-        norm = np.sqrt(nr[0] * nr[0] + nr[1] * nr[1] + nr[2] * nr[2])
-        nr /= np.where(norm > 0, norm, 1.0)
-        pos = pn.astype(np.float32)  # (3, q), µm
-        nrm = nr.astype(np.float32)
+        faces = raster.faces[sl]
+        b64 = raster.bary[sl].T  # (3, q), rows contiguous (see rasterize_uv)
+        q = len(pix)
+        pos64 = np.empty((3, q))
+        blend(face_pos.take(faces, axis=1), b64, pos64, np.empty(q))
+        pos = pos64.astype(np.float32)  # (3, q), µm
+        nrm = np.empty((3, q), dtype=np.float32)
+        tmp = np.empty(q, dtype=np.float32)
+        blend(face_nrm.take(faces, axis=1), b64.astype(np.float32), nrm, tmp)
+        norm = np.multiply(nrm[0], nrm[0])
+        norm += np.multiply(nrm[1], nrm[1], out=tmp)
+        norm += np.multiply(nrm[2], nrm[2], out=tmp)
+        np.sqrt(norm, out=norm)
+        norm[norm == 0] = 1.0
+        nrm /= norm
         for d in range(3):  # row by row: the fast scatter path
             pos_img[d, pix] = pos[d]
             nrm_img[d, pix] = nrm[d]
         return pix, pos, nrm
 
+    offs32 = offs.astype(np.float32)
+
     def layer_coords(pos: np.ndarray, nrm: np.ndarray):
         """Voxel coordinates (3, q) float32 of each layer's samples (3e-5 voxel resolution at
-        500 voxels)."""
+        500 voxels), as :func:`sample` computes them."""
         base = pos * scale[:, None] + shift[:, None]
         step = nrm * scale[:, None]
-        for o in offs:
-            yield base + np.float32(o) * step
+        for o in offs32:
+            yield base + o * step
 
     def sample(pix, pos, nrm, chans) -> None:
+        # layer by layer: the temporaries of one layer of a chunk stay small (an all-layers
+        # call measured no faster and holds five times the memory)
         for k, coords in enumerate(layer_coords(pos, nrm)):
             for c in chans:
                 if order == 1:
@@ -800,8 +813,9 @@ def sample_trilinear(volume: np.ndarray, coords: np.ndarray, *,
     # most chunks lie inside the volume: six reductions tell (NaN makes them False), and only
     # the others build the mask
     with np.errstate(invalid="ignore"):
-        all_ok = bool(z.min() >= 0 and y.min() >= 0 and x.min() >= 0 and z.max() <= nz - 1
-                      and y.max() <= ny - 1 and x.max() <= nx - 1) if z.size else True
+        top = (z.max(), y.max(), x.max()) if z.size else (0, 0, 0)
+        all_ok = bool(z.min() >= 0 and y.min() >= 0 and x.min() >= 0 and top[0] <= nz - 1
+                      and top[1] <= ny - 1 and top[2] <= nx - 1) if z.size else True
         if not all_ok:
             ok = ((z >= 0) & (z <= nz - 1) & (y >= 0) & (y <= ny - 1) & (x >= 0)
                   & (x <= nx - 1))
@@ -811,9 +825,10 @@ def sample_trilinear(volume: np.ndarray, coords: np.ndarray, *,
     # the coordinates are >= 0 here
     lo = []
     frac = []
-    for q, n in ((z, nz), (y, ny), (x, nx)):
+    for q, n, t in ((z, nz, top[0]), (y, ny, top[1]), (x, nx, top[2])):
         qf = np.floor(q)
-        np.minimum(qf, n - 2, out=qf)
+        if not all_ok or t >= n - 1:  # points on the far face: their corner is n - 2
+            np.minimum(qf, n - 2, out=qf)
         lo.append(qf.astype(np.int64))
         fr = q - qf
         frac.append(fr if fr.dtype == np.float32 else fr.astype(np.float32))
@@ -1093,7 +1108,7 @@ def check_extent(mesh: Mesh, volume: Volume, *, tolerance: float = 0.01) -> Exte
     if len(used):
         pts = mesh.vertices[used].mean(axis=1)
         wts = mesh.face_areas
-        verts = mesh.vertices[np.unique(used)]
+        verts = mesh.vertices[np.bincount(used.ravel(), minlength=mesh.n_vertices) > 0]
     else:
         pts = verts = mesh.vertices
         wts = np.ones(len(pts))
