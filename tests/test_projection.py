@@ -383,3 +383,15 @@ def test_sample_trilinear_far_faces_inside_volume():
     assert np.all(np.isfinite(got))
     np.testing.assert_allclose(got, ref, atol=1e-6)
     np.testing.assert_allclose(got[:3], [vol[4, 5, 6], vol[0, 5, 6], vol[4, 0, 6]], atol=1e-6)
+
+
+@pytest.mark.parametrize("load,cpus,expect", [(0.2, 2, 2), (1.0, 2, 2), (2.0, 2, 1), (2.8, 2, 1),
+                                              (0.5, 8, 4), (5.0, 8, 4), (7.4, 8, 2), (30, 8, 1)])
+def test_default_threads_leave_busy_cores_alone(monkeypatch, load, cpus, expect):
+    from tissuecarto import projection as proj
+
+    monkeypatch.setattr(proj.os, "getloadavg", lambda: (load, load, load))
+    monkeypatch.setattr(proj.os, "sched_getaffinity", lambda pid: set(range(cpus)),
+                        raising=False)
+    assert proj._workers(None) == expect
+    assert proj._workers(3) == 3
