@@ -379,11 +379,14 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0,
     if len(multi):
         # deterministic: per pixel, the largest smallest-barycentric, then the lowest face
         # (a face claims a pixel once, so that pair is unique)
+        # (the per-pixel maxima reuse the memory of the claim counts, no longer needed)
         mp = pix[multi]
-        best = np.full(grid * grid, -np.inf)
+        best = counts.view(np.float64) if counts.itemsize == 8 else np.empty(grid * grid)
+        best.fill(-np.inf)
         np.maximum.at(best, mp, sco[multi])
         tied = multi[sco[multi] == best[mp]]
-        low = np.full(grid * grid, np.iinfo(np.int64).max)
+        low = best.view(np.int64)
+        low.fill(np.iinfo(np.int64).max)
         np.minimum.at(low, pix[tied], fac[tied])
         winners = tied[fac[tied] == low[pix[tied]]]
         owner[pix[winners]] = winners
