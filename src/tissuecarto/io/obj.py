@@ -104,10 +104,11 @@ def _parse_fast(data: bytes):
     if not data.endswith(b"\n"):
         data = data + b"\n"
     b = np.frombuffer(data, dtype=np.uint8)
-    nl = np.flatnonzero(b == _NL)
-    if np.count_nonzero(b < _SPACE) != len(nl):  # CR, tabs, other control bytes
+    nl = np.flatnonzero(b < _SPACE)  # the newlines, unless there are other control bytes
+    if not np.all(b[nl] == _NL):  # CR, tabs and the like
         data = data.translate(_WS_TABLE)
         b = np.frombuffer(data, dtype=np.uint8)
+        nl = np.flatnonzero(b == _NL)
     starts = np.empty_like(nl)
     starts[0] = 0
     starts[1:] = nl[:-1] + 1
