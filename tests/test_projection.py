@@ -368,3 +368,30 @@ def test_parity_without_margin_is_subset(basics):
     assert np.all(np.isnan(p.positions[:, ~p.mask]))
     d = np.linalg.norm(p.positions[:, p.mask] - ref_pos[:, p.mask], axis=0)
     assert d.max() <= 1e-3
+
+
+def test_sample_trilinear_far_faces_inside_volume():
+    # every point inside, some exactly on the far faces (corner n - 2, fraction 1): the
+    # unmasked path gives map_coordinates' values there too
+    rng = np.random.default_rng(5)
+    vol = rng.random((5, 6, 7)).astype(np.float32)
+    coords = rng.uniform(0.0, 1.0, (3, 500)) * (np.array(vol.shape)[:, None] - 1)
+    coords[:, :4] = [[4, 0, 4, 2.5], [5, 5, 0, 5], [6, 6, 6, 6]]
+    got = sample_trilinear(vol, coords)
+    ref = ndimage.map_coordinates(vol, coords, order=1, mode="constant", cval=np.nan,
+                                  prefilter=False)
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+    np.testing.assert_allclose(got[:3], [vol[4, 5, 6], vol[0, 5, 6], vol[4, 0, 6]], atol=1e-6)
+
+
+@pytest.mark.parametrize("load,cpus,expect", [(0.2, 2, 2), (1.0, 2, 2), (2.0, 2, 1), (2.8, 2, 1),
+                                              (0.5, 8, 4), (5.0, 8, 4), (7.4, 8, 2), (30, 8, 1)])
+def test_default_threads_leave_busy_cores_alone(monkeypatch, load, cpus, expect):
+    from tissuecarto import projection as proj
+
+    monkeypatch.setattr(proj.os, "getloadavg", lambda: (load, load, load))
+    monkeypatch.setattr(proj.os, "sched_getaffinity", lambda pid: set(range(cpus)),
+                        raising=False)
+    assert proj._workers(None) == expect
+    assert proj._workers(3) == 3

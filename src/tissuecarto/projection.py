@@ -212,17 +212,22 @@ def _scanline_spans(r0, r1, r2, c0, c1, c2, valid, n1: int):
     cmin = np.full(len(sf), np.inf)
     cmax = np.full(len(sf), -np.inf)
     for ra, rb, ca, cb in ((r0, r1, c0, c1), (r1, r2, c1, c2), (r2, r0, c2, c0)):
-        ra, rb, ca, cb = ra[sf], rb[sf], ca[sf], cb[sf]
-        hit = (y >= np.minimum(ra, rb) - eps) & (y <= np.maximum(ra, rb) + eps)
+        # per face first, then per (face, row) only the gathers and the crossing
         dr = rb - ra
         flat = np.abs(dr) <= 1e-12
+        lo_r = np.minimum(ra, rb) - eps
+        hi_r = np.maximum(ra, rb) + eps
+        dc = cb - ca
+        hit = (y >= lo_r[sf]) & (y <= hi_r[sf])
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.clip(np.where(flat, 0.0, (y - ra) / np.where(flat, 1.0, dr)), 0.0, 1.0)
-        x = ca + t * (cb - ca)
-        lo = np.where(flat, np.minimum(ca, cb), x)
-        hi = np.where(flat, np.maximum(ca, cb), x)
-        np.minimum(cmin, np.where(hit, lo, np.inf), out=cmin)
-        np.maximum(cmax, np.where(hit, hi, -np.inf), out=cmax)
+            t = np.clip((y - ra[sf]) / np.where(flat, 1.0, dr)[sf], 0.0, 1.0)
+        x = ca[sf] + t * dc[sf]
+        np.minimum(cmin, x, out=cmin, where=hit)
+        np.maximum(cmax, x, out=cmax, where=hit)
+        if flat.any():  # a horizontal edge on its row: all of it (its crossing lies inside)
+            f = np.flatnonzero(flat[sf] & hit)
+            np.minimum.at(cmin, f, np.minimum(ca, cb)[sf[f]])
+            np.maximum.at(cmax, f, np.maximum(ca, cb)[sf[f]])
     ok = np.isfinite(cmin)
     cl = np.clip(np.ceil(np.where(ok, cmin, 0.0) - eps), 0, n1).astype(np.int64)
     cr = np.clip(np.floor(np.where(ok, cmax, -1.0) + eps), -1, n1).astype(np.int64)
@@ -239,9 +244,24 @@ def _scanline_spans(r0, r1, r2, c0, c1, c2, valid, n1: int):
 
 
 def _workers(workers: int | None) -> int:
-    if workers is None:
-        return max(1, min(os.cpu_count() or 1, 4))
-    return max(1, int(workers))
+    """Threads to use: ``workers``, or by default the CPUs that other work leaves free.
+
+    The default counts this process's CPUs and subtracts what the 1-minute load average says
+    other processes keep busy (the load minus one for this process); at least 1, at most 4.
+    On a shared machine a second thread then only runs when a core is idle: measured at load
+    2.8 on 2 cores, two threads took 12 % more wall and CPU time than one."""
+    if workers is not None:
+        return max(1, int(workers))
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        n = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):  # pragma: no cover - no load average
+        load = 0.0
+    free = n - max(load - 1.0, 0.0)
+    return max(1, min(n, 4, int(free + 0.5)))
 
 
 def _map(func, items: list, workers: int | None):
@@ -271,8 +291,8 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0,
         reference implementation (blender-tissue-cartography 0.0.5) uses 0.01 (its squared
         distance threshold 1e-4).
     workers : int, optional
-        Threads for the chunked passes; default: the number of CPUs (at most 4). The result
-        does not depend on it.
+        Threads for the chunked passes; default: the CPUs left free by other work (from the
+        load average; at most 4). The result does not depend on it.
 
     Returns
     -------
@@ -321,7 +341,7 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0,
     total = int(starts[-1])
     pix = np.empty(total, dtype=np.int64)
     fac = np.empty(total, dtype=np.int64)
-    bar = np.empty((total, 3))
+    bar = np.empty((3, total))  # rows: one barycentric coordinate each
     sco = np.empty(total)
 
     def spans_to_pixels(i: int) -> None:
@@ -337,14 +357,15 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0,
         local = np.arange(sizes[i], dtype=np.int64) - np.repeat(np.cumsum(width) - width, width)
         col = np.repeat(col0, width) + local
         cf = col.astype(np.float64)
-        l0 = np.repeat(a0, width) + np.repeat(b0, width) * cf
-        l1 = np.repeat(a1, width) + np.repeat(b1, width) * cf
-        l2 = 1.0 - l0 - l1
+        l0, l1, l2 = bar[0, out], bar[1, out], bar[2, out]  # written in place
+        np.multiply(np.repeat(b0, width), cf, out=l0)
+        l0 += np.repeat(a0, width)
+        np.multiply(np.repeat(b1, width), cf, out=l1)
+        l1 += np.repeat(a1, width)
+        np.subtract(1.0, l0, out=l2)
+        l2 -= l1
         np.add(np.repeat(row * grid, width), col, out=pix[out])
         fac[out] = np.repeat(sf, width)
-        bar[out, 0] = l0
-        bar[out, 1] = l1
-        bar[out, 2] = l2
         np.minimum(np.minimum(l0, l1), l2, out=sco[out])
 
     for _ in _map(spans_to_pixels, list(range(len(chunks))), workers):
@@ -357,16 +378,22 @@ def rasterize_uv(mesh: Mesh, grid: int = 256, margin: float = 0.0,
     multi = np.flatnonzero(~single)
     if len(multi):
         # deterministic: per pixel, the largest smallest-barycentric, then the lowest face
-        order = np.lexsort((fac[multi], -sco[multi], pix[multi]))
-        m_sorted = multi[order]
-        first = np.ones(len(m_sorted), dtype=bool)
-        first[1:] = pix[m_sorted[1:]] != pix[m_sorted[:-1]]
-        winners = m_sorted[first]
+        # (a face claims a pixel once, so that pair is unique)
+        # (the per-pixel maxima reuse the memory of the claim counts, no longer needed)
+        mp = pix[multi]
+        best = counts.view(np.float64) if counts.itemsize == 8 else np.empty(grid * grid)
+        best.fill(-np.inf)
+        np.maximum.at(best, mp, sco[multi])
+        tied = multi[sco[multi] == best[mp]]
+        low = best.view(np.int64)
+        low.fill(np.iinfo(np.int64).max)
+        np.minimum.at(low, pix[tied], fac[tied])
+        winners = tied[fac[tied] == low[pix[tied]]]
         owner[pix[winners]] = winners
     covered = np.flatnonzero(owner >= 0)
     sel = owner[covered]
     faces = copy_face[fac[sel]]
-    bary = bar[sel]
+    bary = bar[:, sel].T  # (p, 3), each coordinate contiguous (what the sampling reads)
     fix = np.flatnonzero(sco[sel] < 0)  # pixels within the edge tolerance: clamp
     if len(fix):
         b = np.clip(bary[fix], 0.0, 1.0)
@@ -547,8 +574,8 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
         A precomputed :func:`rasterize_uv` of this mesh's UV map at this ``grid`` (reused across
         frames that share a UV map and connectivity); ``margin`` is then ignored.
     workers : int, optional
-        Threads sampling chunks of pixels; default: the number of CPUs (at most 4). The result
-        does not depend on it.
+        Threads sampling chunks of pixels; default: the CPUs left free by other work (from the
+        load average; at most 4). The result does not depend on it.
 
     Returns
     -------
@@ -609,44 +636,57 @@ def project(mesh: Mesh, volume: Volume | np.ndarray,
                     ndimage.spline_filter(np.asarray(vol.data[c], dtype=np.float32),
                                           order=order, output=np.float32)
                     for c in range(n_c)]
-    # per-face corner positions and normals side by side: one gather per pixel chunk
-    face_vals = np.ascontiguousarray(np.concatenate(
-        [mesh.vertices[mesh.faces].reshape(-1, 9), nvals[nfaces].reshape(-1, 9)], axis=1).T)
-    # (18, m): row 3k+d is coordinate d of corner k, positions then normals
+    # per-face corner positions (float64: blended exactly as the reference does, then rounded)
+    # and normals (float32, renormalized anyway): one gather of each per pixel chunk
+    face_pos = np.ascontiguousarray(mesh.vertices[mesh.faces].reshape(-1, 9).T)
+    face_nrm = np.ascontiguousarray(nvals[nfaces].reshape(-1, 9).T, dtype=np.float32)
+    # (9, m): row 3k+d is coordinate d of corner k
     shift = (-origin * inv_vs).astype(np.float32)
     scale = inv_vs.astype(np.float32)
+
+    def blend(vals: np.ndarray, b, out: np.ndarray, tmp: np.ndarray) -> None:
+        for d in range(3):  # x, y, z: a blend of the three corners per row
+            np.multiply(vals[d], b[0], out=out[d])
+            out[d] += np.multiply(vals[d + 3], b[1], out=tmp)
+            out[d] += np.multiply(vals[d + 6], b[2], out=tmp)
 
     def surface(sl: slice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pixels of chunk ``sl``, their positions (3, q) µm and unit normals (3, q), float32
         (also written into the position and normal images)."""
         pix = raster.pixels[sl]
-        b0, b1, b2 = np.ascontiguousarray(raster.bary[sl].T)
-        fv = face_vals.take(raster.faces[sl], axis=1)  # (18, q) contiguous rows
-        out = np.empty((6, len(pix)))
-        for d in range(6):  # x, y, z of the position, then of the normal: a blend per row
-            k = d if d < 3 else d + 6
-            np.multiply(fv[k], b0, out=out[d])
-            out[d] += fv[k + 3] * b1
-            out[d] += fv[k + 6] * b2
-        pn, nr = out[:3], out[3:]
-        norm = np.sqrt(nr[0] * nr[0] + nr[1] * nr[1] + nr[2] * nr[2])
-        nr /= np.where(norm > 0, norm, 1.0)
-        pos = pn.astype(np.float32)  # (3, q), µm
-        nrm = nr.astype(np.float32)
+        faces = raster.faces[sl]
+        b64 = raster.bary[sl].T  # (3, q), rows contiguous (see rasterize_uv)
+        q = len(pix)
+        pos64 = np.empty((3, q))
+        blend(face_pos.take(faces, axis=1), b64, pos64, np.empty(q))
+        pos = pos64.astype(np.float32)  # (3, q), µm
+        nrm = np.empty((3, q), dtype=np.float32)
+        tmp = np.empty(q, dtype=np.float32)
+        blend(face_nrm.take(faces, axis=1), b64.astype(np.float32), nrm, tmp)
+        norm = np.multiply(nrm[0], nrm[0])
+        norm += np.multiply(nrm[1], nrm[1], out=tmp)
+        norm += np.multiply(nrm[2], nrm[2], out=tmp)
+        np.sqrt(norm, out=norm)
+        norm[norm == 0] = 1.0
+        nrm /= norm
         for d in range(3):  # row by row: the fast scatter path
             pos_img[d, pix] = pos[d]
             nrm_img[d, pix] = nrm[d]
         return pix, pos, nrm
 
+    offs32 = offs.astype(np.float32)
+
     def layer_coords(pos: np.ndarray, nrm: np.ndarray):
         """Voxel coordinates (3, q) float32 of each layer's samples (3e-5 voxel resolution at
-        500 voxels)."""
+        500 voxels), as :func:`sample` computes them."""
         base = pos * scale[:, None] + shift[:, None]
         step = nrm * scale[:, None]
-        for o in offs:
-            yield base + np.float32(o) * step
+        for o in offs32:
+            yield base + o * step
 
     def sample(pix, pos, nrm, chans) -> None:
+        # layer by layer: the temporaries of one layer of a chunk stay small (an all-layers
+        # call measured no faster and holds five times the memory)
         for k, coords in enumerate(layer_coords(pos, nrm)):
             for c in chans:
                 if order == 1:
@@ -752,7 +792,8 @@ def sample_trilinear(volume: np.ndarray, coords: np.ndarray, *,
     """Trilinear interpolation of a 3D array at fractional voxel coordinates.
 
     Same values as ``scipy.ndimage.map_coordinates(volume, coords, order=1, mode="constant",
-    cval=nan)`` (points outside [0, n-1] on any axis give NaN), about 1.5x faster: the eight
+    cval=nan)`` (points outside [0, n-1] on any axis give NaN), about 2x faster (4.7M points
+    of the 1024^2 x 5 benchmark: 270-350 ms against 670-750 ms, load 2.4): the eight
     corner values are gathered from the flat array and blended in float32.
 
     Parameters
@@ -791,8 +832,9 @@ def sample_trilinear(volume: np.ndarray, coords: np.ndarray, *,
     # most chunks lie inside the volume: six reductions tell (NaN makes them False), and only
     # the others build the mask
     with np.errstate(invalid="ignore"):
-        all_ok = bool(z.min() >= 0 and y.min() >= 0 and x.min() >= 0 and z.max() <= nz - 1
-                      and y.max() <= ny - 1 and x.max() <= nx - 1) if z.size else True
+        top = (z.max(), y.max(), x.max()) if z.size else (0, 0, 0)
+        all_ok = bool(z.min() >= 0 and y.min() >= 0 and x.min() >= 0 and top[0] <= nz - 1
+                      and top[1] <= ny - 1 and top[2] <= nx - 1) if z.size else True
         if not all_ok:
             ok = ((z >= 0) & (z <= nz - 1) & (y >= 0) & (y <= ny - 1) & (x >= 0)
                   & (x <= nx - 1))
@@ -802,9 +844,10 @@ def sample_trilinear(volume: np.ndarray, coords: np.ndarray, *,
     # the coordinates are >= 0 here
     lo = []
     frac = []
-    for q, n in ((z, nz), (y, ny), (x, nx)):
+    for q, n, t in ((z, nz, top[0]), (y, ny, top[1]), (x, nx, top[2])):
         qf = np.floor(q)
-        np.minimum(qf, n - 2, out=qf)
+        if not all_ok or t >= n - 1:  # points on the far face: their corner is n - 2
+            np.minimum(qf, n - 2, out=qf)
         lo.append(qf.astype(np.int64))
         fr = q - qf
         frac.append(fr if fr.dtype == np.float32 else fr.astype(np.float32))
@@ -1084,7 +1127,7 @@ def check_extent(mesh: Mesh, volume: Volume, *, tolerance: float = 0.01) -> Exte
     if len(used):
         pts = mesh.vertices[used].mean(axis=1)
         wts = mesh.face_areas
-        verts = mesh.vertices[np.unique(used)]
+        verts = mesh.vertices[np.bincount(used.ravel(), minlength=mesh.n_vertices) > 0]
     else:
         pts = verts = mesh.vertices
         wts = np.ones(len(pts))
