@@ -221,6 +221,12 @@ def main(argv=None) -> int:
                 print(f"ratio reference / ours (default threads): wall {rw / ow:.1f}x, CPU "
                       f"{rc / oc:.1f}x, median per round (wall) {paired:.1f}x; load average "
                       f"now {os.getloadavg()[0]:.2f}")
+                # a movie's frames share the keyframe's UV map: projection caches its raster
+                # (keyed by the UV map), so every frame after a worker's first skips it
+                of = med(r[0] - r[1] for r in runs[None])
+                print(f"per movie frame (the UV raster cached, as for every frame after a "
+                      f"worker's first): ours {of:.3f} s wall, ratio reference / ours "
+                      f"{rw / of:.1f}x (the reference redoes its UV interpolation every call)")
             ref.close()
     return 0
 
