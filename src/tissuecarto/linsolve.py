@@ -193,7 +193,8 @@ def solve_spd_columns(a: sp.spmatrix, b: np.ndarray, x0: np.ndarray, *, rtol: fl
 
 def solve_spd_two_level(a: sp.spmatrix, b: np.ndarray, coarse: sp.spmatrix, *, block: int = 1,
                         diag_blocks: np.ndarray | None = None, rtol: float = 1e-8,
-                        maxiter: int = 2000) -> np.ndarray:
+                        maxiter: int = 2000,
+                        coarse_matrix: sp.spmatrix | None = None) -> np.ndarray:
     """Solve ``a x = b`` (sparse SPD, one right-hand side) by conjugate gradients with a
     two-level additive preconditioner: block-Jacobi plus the coarse correction
     ``C (C^T a C)^-1 C^T`` for the coarse space spanned by the columns of ``coarse``.
@@ -218,6 +219,9 @@ def solve_spd_two_level(a: sp.spmatrix, b: np.ndarray, coarse: sp.spmatrix, *, b
     rtol : float
         Relative residual to reach.
     maxiter : int
+    coarse_matrix : (kc, kc) sparse matrix, optional
+        The Galerkin product ``coarse^T a coarse``, when the caller assembles it more cheaply
+        than the sparse product (a fixed pattern).
 
     Returns
     -------
@@ -235,7 +239,10 @@ def solve_spd_two_level(a: sp.spmatrix, b: np.ndarray, coarse: sp.spmatrix, *, b
     jac = _block_jacobi(acsr, block, diag_blocks)
     c = sp.csr_matrix(coarse)
     ct = c.T.tocsr()
-    a2 = (ct @ (a @ c)).tocsc()
+    if coarse_matrix is not None and coarse_matrix.shape != (c.shape[1], c.shape[1]):
+        raise ValueError(f"solve_spd_two_level: coarse_matrix {coarse_matrix.shape} does not "
+                         f"match coarse {coarse.shape}")
+    a2 = (ct @ (a @ c) if coarse_matrix is None else coarse_matrix).tocsc()
     a2 = a2 + sp.identity(a2.shape[0]) * (1e-12 * max(float(a2.diagonal().mean()), 1e-300))
     solve2 = factorize_spd(a2)
     m = LinearOperator(a.shape, dtype=np.float64,

@@ -32,7 +32,6 @@ import contextlib
 
 import numpy as np
 import scipy.sparse as sp
-from scipy import ndimage
 
 from .geometry import SurfaceLocator, cotangent_laplacian, face_normals, vertex_normals
 from .linsolve import solve_spd, solve_spd_two_level
@@ -45,6 +44,11 @@ _RTOL = 1e-4
 # the same on the control points: their few unknowns each carry many samples, and a looser
 # step converges within the Gauss-Newton rounds (the same errors on the 5k and 20k spheres)
 _RTOL_CONTROLS = 1e-3
+
+# spacing of the coarse level of the control-point solve, in control spacings: the CG
+# iterations hardly depend on it (86k vertices, 15.8k controls: 18 at 6x, 19 at 12x, 22 at 16x,
+# 50 without), its factorization does (0.28 s at 6x, 0.016 s at 12x)
+_COARSE_FACTOR = 12.0
 
 __all__ = ["align_to_pattern", "carry_alignment", "pattern_mismatch"]
 
@@ -86,18 +90,79 @@ def _vertex_centroid_samples(faces: np.ndarray, n: int) -> sp.csr_matrix:
 _SAMPLES_ON_CONTROLS = _vertex_centroid_samples
 
 
-# volumes up to this many voxels are smoothed whole; larger (and lazy) ones block by block
-# where the samples are (the same values: the blocks are filtered with a halo of the kernel's
-# radius, and at the volume's faces the crop's faces are the volume's)
+# volumes up to this many voxels are smoothed whole when first sampled; larger (and lazy) ones
+# block by block where the samples are. Either way each block is filtered from a crop with a
+# halo of the kernel's radius (at the volume's faces the crop's faces are the volume's, and
+# its edge voxels are repeated), so the values do not depend on which blocks were computed.
 _WHOLE_VOXELS = 1 << 24
 _BLOCK = 32
 
 
+def _gaussian_matrix(n_in: int, lo: int, hi: int, sigma: float) -> np.ndarray:
+    """(hi - lo, n_in) float32: a Gaussian of ``sigma`` voxels (radius ``int(4 sigma +
+    0.5)``, scipy's ``truncate=4``) along an axis of ``n_in`` voxels, evaluated at voxels
+    ``lo:hi``, the voxels beyond the ends repeating the end ones (``mode="nearest"``)."""
+    r = int(4.0 * sigma + 0.5)
+    t = np.arange(-r, r + 1)
+    phi = np.exp(-0.5 / (sigma * sigma) * t.astype(np.float64) ** 2)
+    phi /= phi.sum()
+    rows = np.repeat(np.arange(hi - lo), 2 * r + 1)
+    cols = np.clip((np.arange(lo, hi)[:, None] + t[None, :]).ravel(), 0, n_in - 1)
+    w = np.zeros((hi - lo, n_in))
+    np.add.at(w, (rows, cols), np.tile(phi, hi - lo))
+    return w.astype(np.float32)
+
+
+def _blocks_touched(grid: tuple[int, ...], q: np.ndarray, shape: np.ndarray, blk: np.ndarray,
+                    support: float) -> np.ndarray:
+    """(grid) bool: the blocks of ``blk`` voxels holding voxels within ``support`` voxels of
+    the points ``q`` (3, p) (what :func:`tissuecarto.io.volumes._mark_blocks` marks), from
+    the distinct pairs of first and last block of the points (a few thousand for a surface's
+    hundreds of thousands of samples)."""
+    touched = np.zeros(grid, dtype=bool)
+    q = q[:, np.isfinite(q).all(axis=0)]
+    if q.shape[1] == 0:
+        return touched
+    # floor(clip(floor(v), 0, n - 1) / b) = floor(clip(v, 0, n - 1) / b) for integers n, b
+    g = np.asarray(grid, dtype=np.float64)
+    lin = []
+    for shift in (1.0 - support, support):
+        code = np.zeros(q.shape[1])
+        for d in range(3):
+            b = np.clip(q[d] + shift, 0, shape[d] - 1)
+            b /= blk[d]
+            code *= g[d]
+            code += np.floor(b, out=b)
+        lin.append(code)
+    n_b = float(np.prod(g))
+    if n_b * n_b < 2.0 ** 53:  # one float code per pair, exact
+        lin[0] *= n_b
+        lin[0] += lin[1]
+        pairs = np.unique(lin[0]).astype(np.int64)
+        first, last = pairs // int(n_b), pairs % int(n_b)
+    else:  # pragma: no cover - blocks of a few voxels in a huge volume
+        first, last = np.unique(np.stack(lin).astype(np.int64), axis=1)
+    lo, hi = np.unravel_index(first, grid), np.unravel_index(last, grid)
+    span = max(int((h - lo_).max()) for lo_, h in zip(lo, hi))
+    for dz in range(span + 1):
+        for dy in range(span + 1):
+            for dx in range(span + 1):
+                d = (dz, dy, dx)
+                sel = (lo[0] + dz <= hi[0]) & (lo[1] + dy <= hi[1]) & (lo[2] + dx <= hi[2])
+                if sel.any():
+                    touched[tuple(lo[k][sel] + d[k] for k in range(3))] = True
+    return touched
+
+
 class _Smoothed:
-    """One channel smoothed with a Gaussian, as a float32 (z, y, x) array ``values``; for a big
-    or lazy volume only the blocks around the points given to :meth:`ensure` are computed (the
-    others stay zero, their pages never touched), so memory follows the surface, not the
-    volume."""
+    """One channel smoothed with a Gaussian, as a float32 (z, y, x) array ``values``; only the
+    blocks around the points given to :meth:`ensure` are computed (the others stay zero; for a
+    big or lazy volume their pages are never touched, so memory follows the surface, not the
+    volume; a small one is smoothed whole on the first call).
+
+    Each block is three small matrix products with the banded Gaussian matrices of its crop
+    (:func:`_gaussian_matrix`; about 10x faster than ``scipy.ndimage.gaussian_filter`` on the
+    same voxels, which it equals within float32 rounding)."""
 
     def __init__(self, volume, c: int, sigma_vox: np.ndarray) -> None:
         self.volume, self.c = volume, c
@@ -105,45 +170,62 @@ class _Smoothed:
         shape = tuple(int(n) for n in volume.shape)
         self.shape = np.asarray(shape)
         self.whole = not getattr(volume, "lazy", False) and int(np.prod(shape)) <= _WHOLE_VOXELS
-        if self.whole:
-            self.values = self._filtered(((0, shape[0]), (0, shape[1]), (0, shape[2])))
-            return
         # scipy's kernel radius for truncate=4
         self.radius = np.array([int(4.0 * sd + 0.5) if sd > 0 else 0 for sd in self.sigma])
         self.block = np.asarray(getattr(volume.data, "block", None) or (_BLOCK,) * 3)
         self.values = np.zeros(shape, dtype=np.float32)
         self.done = np.zeros(tuple(int(n) for n in -(-self.shape // self.block)), dtype=bool)
+        self._matrices: dict = {}
 
-    def _filtered(self, box) -> np.ndarray:
-        (z0, z1), (y0, y1), (x0, x1) = box
-        ch = np.asarray(self.volume.data[self.c, z0:z1, y0:y1, x0:x1], dtype=np.float32)
-        if np.any(self.sigma > 0):
-            ch = ndimage.gaussian_filter(ch, self.sigma, mode="nearest")
-        return np.ascontiguousarray(ch, dtype=np.float32)
+    def _matrix(self, d: int, n_in: int, lo: int, hi: int) -> np.ndarray:
+        k = (d, n_in, lo, hi)
+        if k not in self._matrices:
+            self._matrices[k] = _gaussian_matrix(n_in, lo, hi, float(self.sigma[d]))
+        return self._matrices[k]
+
+    def _smooth(self, crop: np.ndarray, inner) -> np.ndarray:
+        """The Gaussian of ``crop`` (float32 (z, y, x)) at its voxels ``inner`` ((lo, hi) per
+        axis, crop coordinates)."""
+        (a0, b0), (a1, b1), (a2, b2) = inner
+        n0, n1, n2 = crop.shape
+        out = crop[a0:b0] if self.sigma[0] <= 0 else (
+            self._matrix(0, n0, a0, b0) @ crop.reshape(n0, -1)).reshape(b0 - a0, n1, n2)
+        out = out[:, :, a2:b2] if self.sigma[2] <= 0 else (
+            out.reshape(-1, n2) @ self._matrix(2, n2, a2, b2).T).reshape(b0 - a0, n1, b2 - a2)
+        return out[:, a1:b1] if self.sigma[1] <= 0 else np.matmul(
+            self._matrix(1, n1, a1, b1), out)
 
     def ensure(self, vox: np.ndarray, support: float) -> None:
         """Compute the blocks that trilinear samples within ``support`` voxels of ``vox``
         (3, k) read."""
         if self.whole:
-            return
-        from .io.volumes import _mark_blocks
-
-        need = np.zeros_like(self.done)
-        _mark_blocks(need, vox, self.shape, self.block, support)
-        need &= ~self.done
-        if not need.any():
-            return
+            if self.done.all():
+                return
+            need = np.ones_like(self.done)
+        else:
+            need = _blocks_touched(self.done.shape, vox, self.shape, self.block, support)
+            need &= ~self.done
+            if not need.any():
+                return
         blk, r, n = self.block, self.radius, self.shape
-        for bz, by in zip(*np.nonzero(need.any(axis=2))):
-            row = need[bz, by].astype(np.int8)
-            edges = np.flatnonzero(np.diff(np.concatenate([[0], row, [0]])))
-            for a, b in zip(edges[::2], edges[1::2]):
-                lo = np.array([bz * blk[0], by * blk[1], a * blk[2]])
-                hi = np.minimum(np.array([lo[0] + blk[0], lo[1] + blk[1], b * blk[2]]), n)
-                clo, chi = np.maximum(lo - r, 0), np.minimum(hi + r, n)
-                sm = self._filtered(tuple(zip(clo.tolist(), chi.tolist())))
-                inner = tuple(slice(int(lo[d] - clo[d]), int(hi[d] - clo[d])) for d in range(3))
-                self.values[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = sm[inner]
+        with _one_blas_thread():
+            for bz, by in zip(*np.nonzero(need.any(axis=2))):
+                row = need[bz, by].astype(np.int8)
+                edges = np.flatnonzero(np.diff(np.concatenate([[0], row, [0]])))
+                for a, b in zip(edges[::2], edges[1::2]):  # a run of blocks along x: one read
+                    lo = np.array([bz * blk[0], by * blk[1], a * blk[2]])
+                    hi = np.minimum(np.array([lo[0] + blk[0], lo[1] + blk[1], b * blk[2]]), n)
+                    clo, chi = np.maximum(lo - r, 0), np.minimum(hi + r, n)
+                    (z0, z1), (y0, y1), (x0, x1) = zip(clo.tolist(), chi.tolist())
+                    run = np.asarray(self.volume.data[self.c, z0:z1, y0:y1, x0:x1],
+                                     dtype=np.float32)
+                    for xb in range(int(lo[2]), int(hi[2]), int(blk[2])):
+                        xe = min(xb + int(blk[2]), int(n[2]))
+                        c0, c1 = max(xb - int(r[2]), 0), min(xe + int(r[2]), int(n[2]))
+                        crop = np.ascontiguousarray(run[:, :, c0 - x0:c1 - x0])
+                        inner = ((int(lo[0] - z0), int(hi[0] - z0)),
+                                 (int(lo[1] - y0), int(hi[1] - y0)), (xb - c0, xe - c0))
+                        self.values[lo[0]:hi[0], lo[1]:hi[1], xb:xe] = self._smooth(crop, inner)
         self.done |= need
 
 
@@ -355,6 +437,56 @@ def _control_points(x: np.ndarray, spacing: float, k: int = 6
                           shape=(n, m)), ctrl)
 
 
+def _galerkin_map(pat: sp.csr_matrix, key: np.ndarray, pr2: sp.csr_matrix):
+    """The coarse level's Galerkin product ``C^T A C`` (``C = pr2 (x) I``) of a block matrix
+    ``A`` with the fixed block pattern ``pat`` (m x m; ``key`` its entries' ``row * m +
+    col``, sorted), as a function of its blocks: two fixed sparse maps, the first summing
+    over the columns' coarse controls, the second over the rows', built once (scipy's
+    product of the assembled matrices redoes their structure at every Gauss-Newton round).
+
+    Returns
+    -------
+    callable
+        ``galerkin(W, block_cols)`` for the pattern's values ``W`` (npat, p) (a column per
+        entry of a block's upper triangle, and a zero column last) and ``block_cols``
+        (kc * kc,) the column of each entry of a block: the coarse matrix, CSR
+        (kc * m2, kc * m2).
+    """
+    m = pat.shape[0]
+    p2 = pr2.tocsr()
+    m2 = p2.shape[1]
+    k2 = int(np.diff(p2.indptr).max())
+    if np.any(np.diff(p2.indptr) != k2):  # pragma: no cover - k controls per control
+        raise AssertionError("coarse interpolation with a varying support")
+    ci, cw = p2.indices.reshape(m, k2), p2.data.reshape(m, k2)
+    rows, cols = key // m, key % m
+
+    def summing(r, c, n_in):
+        """Entries (r, c) (pattern order) onto (r, coarse of c): the map and its keys."""
+        kk = (r[:, None] * m2 + ci[c]).ravel()
+        out, inv = np.unique(kk, return_inverse=True)
+        q = sp.csr_matrix((cw[c].ravel(), (inv.ravel(), np.repeat(np.arange(n_in), k2))),
+                          shape=(len(out), n_in))
+        return q, out
+
+    q1, k1 = summing(rows, cols, len(key))  # (i, J)
+    # then over the rows' coarse controls: (i, J) -> (J, i) -> (J, I), read as (I, J) (the
+    # blocks are symmetric, so is the product)
+    q2, k2_ = summing(k1 % m2, k1 // m2, len(k1))
+    rr, cc = k2_ // m2, k2_ % m2
+    indptr = np.searchsorted(rr, np.arange(m2 + 1))
+    n2 = len(k2_)
+
+    def galerkin(w: np.ndarray, block_cols: np.ndarray) -> sp.csr_matrix:
+        kc = round(np.sqrt(len(block_cols)))
+        v = q2 @ (q1 @ w[:, :-1])
+        v = np.take(np.concatenate([v, np.zeros((n2, 1))], axis=1), block_cols, axis=1)
+        return sp.bsr_matrix((v.reshape(n2, kc, kc), cc, indptr),
+                             shape=(kc * m2, kc * m2)).tocsr()
+
+    return galerkin
+
+
 def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, cur_inv,
                        cur_org, loc, h, spacing, smoothness, iterations, anchor,
                        intensity_smoothness):
@@ -375,8 +507,8 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
     PrT = Pr.T.tocsr()
     local = intensity_smoothness is not None
     kc = 3 + 2 * n_ch if local else 3
-    # the coarse level of the solve's preconditioner: controls 6x further apart
-    Pr2, _ = _control_points(ctrl, 6.0 * spacing, k=4)
+    # the coarse level of the solve's preconditioner: controls _COARSE_FACTOR x further apart
+    Pr2, _ = _control_points(ctrl, _COARSE_FACTOR * spacing, k=4)
     coarse = sp.kron(Pr2, sp.identity(kc), format="csr") if Pr2.shape[1] < m else None
     J = _sample(ref_ch, ref_inv, ref_org, Bs @ np.asarray(reference.vertices, dtype=np.float64))
     gain, off, scale = _intensity_match(J, _sample(cur_ch, cur_inv, cur_org, Bs @ x0))
@@ -415,6 +547,19 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
 
     plp_v, pp_v = on_pattern(PLP), on_pattern(PP)
     diag_p = np.searchsorted(key, np.arange(m, dtype=np.int64) * (m + 1))
+    # the blocks' upper triangle, one column of the pattern's values each (a channel's gain
+    # and offset do not meet another channel's: those entries stay zero), and where each of
+    # the kc * kc entries of a block reads from
+    pairs = [(i, j) for i in range(3) for j in range(i, 3)]
+    if local:
+        for c in range(n_ch):
+            gi, oi = 3 + 2 * c, 4 + 2 * c
+            pairs += [p for i in range(3) for p in ((i, gi), (i, oi))]
+            pairs += [(gi, gi), (gi, oi), (oi, oi)]
+    col = {p: i for i, p in enumerate(pairs)}
+    block_cols = np.array([col.get((min(a, b), max(a, b)), len(pairs))
+                           for a in range(kc) for b in range(kc)])
+    coarse_galerkin = _galerkin_map(pat, key, Pr2) if coarse is not None else None
     x = x0.copy()
     lg = np.zeros((n_ch, n))
     lo = np.zeros((n_ch, n))
@@ -450,26 +595,18 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
         if local:
             gv = (gain / scale) * vals * ok
             okf = ok.astype(np.float64)
-        # the upper triangle's weights per sample, lumped and Galerkin-multiplied in one pass
-        pairs, wts = [], []
-        for i in range(3):
-            for j in range(i, 3):
-                pairs.append((i, j))
-                wts.append((q[i] * q[j]).sum(axis=0))
+        # the upper triangle's weights per sample (in the order of ``pairs``), lumped and
+        # Galerkin-multiplied in one pass
+        wts = [(q[i] * q[j]).sum(axis=0) for i in range(3) for j in range(i, 3)]
         grads_w = [(q[d] * r).sum(axis=0) for d in range(3)]
         if local:
             for c in range(n_ch):
-                gi, oi = 3 + 2 * c, 4 + 2 * c
                 for i in range(3):
-                    pairs += [(i, gi), (i, oi)]
                     wts += [q[i][c] * gv[c], q[i][c] * okf[c]]
-                pairs += [(gi, gi), (gi, oi), (oi, oi)]
                 wts += [gv[c] ** 2, gv[c] * okf[c], okf[c]]
                 grads_w += [gv[c] * r[c], okf[c] * r[c]]
-        pi, pj = np.array(pairs).T
-        V = np.zeros((npat, kc, kc))
-        V[:, pi, pj] = M @ (BsT @ np.stack(wts, axis=1))
-        V[:, pj, pi] = V[:, pi, pj]  # the data term's blocks are symmetric
+        # the blocks' upper triangles, one column per pair (the blocks are symmetric)
+        W = M @ (BsT @ np.stack(wts, axis=1))
         grad_c = PrT @ (BsT @ np.stack(grads_w, axis=1))  # (m, kc)
         # the per-vertex weights of the full system: mean data weight per tangential unknown
         tan_scale = max(float((B2T @ (gt ** 2).sum(axis=(0, 2))).sum() / (2 * n)), 1e-12)
@@ -478,7 +615,7 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
         D = x - x0
         rd = lam * plp_v + mu * pp_v
         for d in range(3):
-            V[:, d, d] += rd
+            W[:, col[d, d]] += rd
         rhs_r = [PrT @ (lam * (lap @ D[:, d]) + mu * D[:, d]) for d in range(3)]
         if local:
             for c in range(n_ch):
@@ -487,19 +624,23 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
                 for j, sc, field in ((3 + 2 * c, wg, lg[c]), (4 + 2 * c, wo, lo[c])):
                     sc = max(sc, 1e-12)
                     lam_i = sc * (float(intensity_smoothness) / h) ** 2 / lap_mean
-                    V[:, j, j] += lam_i * plp_v + (anchor * sc) * pp_v
+                    W[:, col[j, j]] += lam_i * plp_v + (anchor * sc) * pp_v
                     rhs_r.append(PrT @ (lam_i * (lap @ field) + (anchor * sc) * field))
         # control-major unknowns: (control, kc)
         rhs = -(grad_c + np.stack(rhs_r, axis=1)).ravel()
-        A = sp.bsr_matrix((V, pat.indices, pat.indptr), shape=(kc * m, kc * m))
-        dblk = V[diag_p]
+        W = np.concatenate([W, np.zeros((npat, 1))], axis=1)
+        # (np.take keeps the blocks C-contiguous: BSR's product would copy them every time)
+        A = sp.bsr_matrix((np.take(W, block_cols, axis=1).reshape(npat, kc, kc), pat.indices,
+                           pat.indptr), shape=(kc * m, kc * m))
+        dblk = np.take(W[diag_p], block_cols, axis=1).reshape(m, kc, kc)
         with _one_blas_thread():
             if coarse is None:
                 sol = solve_spd(A.tocsr(), rhs, block=kc, rtol=_RTOL_CONTROLS,
                                 diag_blocks=dblk)
             else:
-                sol = solve_spd_two_level(A.tocsr(), rhs, coarse, block=kc, diag_blocks=dblk,
-                                          rtol=_RTOL_CONTROLS)
+                sol = solve_spd_two_level(A, rhs, coarse, block=kc, diag_blocks=dblk,
+                                          rtol=_RTOL_CONTROLS,
+                                          coarse_matrix=coarse_galerkin(W, block_cols))
         sol = sol.reshape(m, kc).T.ravel()  # block order
         u = Pr @ sol[:3 * m].reshape(3, m).T  # (n, 3)
         step = u - np.einsum("ij,ij->i", u, nv)[:, None] * nv
@@ -530,7 +671,7 @@ def _step_without_flips(loc, x: np.ndarray, step: np.ndarray, faces: np.ndarray,
     """
     frac = 1.0
     for _ in range(halvings):
-        _, _, xn, _ = loc.query(x + frac * step)
+        _, _, xn = loc.closest(x + frac * step)
         if (np.einsum("ij,ij->i", face_normals(xn, faces), fn0) > 0).all():
             return xn, frac
         frac *= 0.5
