@@ -246,18 +246,77 @@ def _sample(chans, inv_vs, origin, pts: np.ndarray, grad: bool = False):
     vox = ((pts - origin) * inv_vs).T  # (3, k)
     for ch in chans:
         ch.ensure(vox, 2.0 if grad else 1.0)
-    vals = np.stack([sample_trilinear(ch.values, vox) for ch in chans]).astype(np.float64)
     if not grad:
-        return vals
+        return np.stack([sample_trilinear(ch.values, vox) for ch in chans]).astype(np.float64)
+    vals = np.empty((len(chans), vox.shape[1]))
     g = np.empty(vals.shape + (3,))
-    for d in range(3):
-        e = np.zeros((3, 1))
-        e[d] = 1.0
-        for c, ch in enumerate(chans):
-            hi = sample_trilinear(ch.values, vox + e)
-            lo = sample_trilinear(ch.values, vox - e)
-            g[c, :, d] = (hi.astype(np.float64) - lo) * (0.5 * inv_vs[d])
+    for c, ch in enumerate(chans):
+        vals[c], diff = _trilinear_and_differences(ch.values, vox)
+        for d in range(3):
+            g[c, :, d] = diff[d] * (0.5 * inv_vs[d])
     return vals, g
+
+
+def _trilinear_and_differences(values: np.ndarray, vox: np.ndarray):
+    """The trilinear sample (k,) float32 of a (z, y, x) float32 array at voxel coordinates
+    ``vox`` (3, k), and per axis ``d`` the difference (3, k) float64 of the samples one voxel
+    either side, ``T(p + e_d) - T(p - e_d)``: what seven calls of
+    :func:`tissuecarto.projection.sample_trilinear` give (the same corners and fractions, the
+    same float32 blends), from one set of 32 corner gathers (the seven points share their
+    fractions, and their corners overlap). NaN where a point is outside ``[0, n - 1]``."""
+    shape = values.shape
+    flat = values.reshape(-1)
+    sz, sy = shape[1] * shape[2], shape[2]
+    with np.errstate(invalid="ignore"):
+        inside = np.ones(vox.shape[1], dtype=bool)
+        inner = []  # the points whose neighbours along an axis are inside too
+        for d in range(3):
+            inside &= (vox[d] >= 0) & (vox[d] <= shape[d] - 1)
+            inner.append((vox[d] >= 1) & (vox[d] <= shape[d] - 2))
+    q = np.where(inside, vox, 0.0)
+    lo, frac = [], []
+    for d in range(3):
+        qf = np.minimum(np.floor(q[d]), shape[d] - 2)
+        lo.append(qf.astype(np.int64))
+        frac.append((q[d] - qf).astype(np.float32))
+    base = (lo[0] * shape[1] + lo[1]) * shape[2] + lo[2]
+    fz, fy, fx = frac
+    corners: dict = {}
+    lerps: dict = {}
+
+    def corner(o: int) -> np.ndarray:
+        if o not in corners:  # clipped: only the points whose result is NaN reach outside
+            corners[o] = flat.take(base + o, mode="clip")
+        return corners[o]
+
+    def lerp_x(o: int) -> np.ndarray:
+        if o not in lerps:
+            a = corner(o)
+            v = corner(o + 1) - a
+            v *= fx
+            v += a
+            lerps[o] = v
+        return lerps[o]
+
+    def trilinear(o: int) -> np.ndarray:
+        c00 = np.subtract(lerp_x(o + sy), lerp_x(o))
+        c00 *= fy
+        c00 += lerp_x(o)
+        c10 = np.subtract(lerp_x(o + sz + sy), lerp_x(o + sz))
+        c10 *= fy
+        c10 += lerp_x(o + sz)
+        c10 -= c00
+        c10 *= fz
+        c00 += c10
+        return c00
+
+    val = trilinear(0)
+    val[~inside] = np.nan
+    diff = np.empty((3, vox.shape[1]))
+    for d, step in enumerate((sz, sy, 1)):
+        np.subtract(trilinear(step), trilinear(-step), out=diff[d], dtype=np.float64)
+        diff[d][~(inside & inner[d])] = np.nan
+    return val, diff
 
 
 def _trilinear_with_gradient(values: np.ndarray, vox: np.ndarray):
@@ -447,10 +506,9 @@ def _galerkin_map(pat: sp.csr_matrix, key: np.ndarray, pr2: sp.csr_matrix):
     Returns
     -------
     callable
-        ``galerkin(W, block_cols)`` for the pattern's values ``W`` (npat, p) (a column per
-        entry of a block's upper triangle, and a zero column last) and ``block_cols``
-        (kc * kc,) the column of each entry of a block: the coarse matrix, CSR
-        (kc * m2, kc * m2).
+        ``galerkin(W, expand)`` for the pattern's values ``W`` (npat, p) (a column per
+        entry of a block's upper triangle) and ``expand`` (p, kc * kc), the 0/1 matrix that
+        spreads them onto the blocks' entries: the coarse matrix, CSR (kc * m2, kc * m2).
     """
     m = pat.shape[0]
     p2 = pr2.tocsr()
@@ -477,10 +535,9 @@ def _galerkin_map(pat: sp.csr_matrix, key: np.ndarray, pr2: sp.csr_matrix):
     indptr = np.searchsorted(rr, np.arange(m2 + 1))
     n2 = len(k2_)
 
-    def galerkin(w: np.ndarray, block_cols: np.ndarray) -> sp.csr_matrix:
-        kc = round(np.sqrt(len(block_cols)))
-        v = q2 @ (q1 @ w[:, :-1])
-        v = np.take(np.concatenate([v, np.zeros((n2, 1))], axis=1), block_cols, axis=1)
+    def galerkin(w: np.ndarray, expand: np.ndarray) -> sp.csr_matrix:
+        kc = round(np.sqrt(expand.shape[1]))
+        v = (q2 @ (q1 @ w)) @ expand
         return sp.bsr_matrix((v.reshape(n2, kc, kc), cc, indptr),
                              shape=(kc * m2, kc * m2)).tocsr()
 
@@ -511,7 +568,10 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
     Pr2, _ = _control_points(ctrl, _COARSE_FACTOR * spacing, k=4)
     coarse = sp.kron(Pr2, sp.identity(kc), format="csr") if Pr2.shape[1] < m else None
     J = _sample(ref_ch, ref_inv, ref_org, Bs @ np.asarray(reference.vertices, dtype=np.float64))
-    gain, off, scale = _intensity_match(J, _sample(cur_ch, cur_inv, cur_org, Bs @ x0))
+    # the first round's samples (at x0) also give the intensity match
+    first = _sample(cur_ch, cur_inv, cur_org, Bs @ x0, grad=True) if iterations > 0 else None
+    gain, off, scale = _intensity_match(J, first[0] if first is not None else _sample(
+        cur_ch, cur_inv, cur_org, Bs @ x0))
     lap = -cotangent_laplacian(x0, faces)
     lap_mean = max(float(lap.diagonal().mean()), 1e-12)
     # Galerkin products of the per-vertex operators (fixed: the controls do not move)
@@ -559,6 +619,16 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
     col = {p: i for i, p in enumerate(pairs)}
     block_cols = np.array([col.get((min(a, b), max(a, b)), len(pairs))
                            for a in range(kc) for b in range(kc)])
+    # the normal matrix, its blocks rewritten in place every round
+    blocks = np.zeros((npat, kc, kc))
+    A = sp.bsr_matrix((blocks, pat.indices, pat.indptr), shape=(kc * m, kc * m), copy=False)
+    if not np.shares_memory(A.data, blocks):  # pragma: no cover - scipy copied the blocks
+        raise AssertionError("BSR matrix does not share its blocks")
+    # W (npat, pairs) @ expand = the blocks (npat, kc * kc): a product with a 0/1 matrix (exact,
+    # and 3x faster than the gather np.take(W, block_cols, axis=1))
+    expand = np.zeros((len(pairs), kc * kc))
+    have = block_cols < len(pairs)
+    expand[block_cols[have], np.flatnonzero(have)] = 1.0
     coarse_galerkin = _galerkin_map(pat, key, Pr2) if coarse is not None else None
     x = x0.copy()
     lg = np.zeros((n_ch, n))
@@ -571,8 +641,8 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
         G = gain * (1.0 + (Bs @ lg.T).T) / scale
         return G * vals + (off / scale + (Bs @ lo.T).T) - J / scale, G
 
-    for _ in range(int(iterations)):
-        vals, grads = _sample(cur_ch, cur_inv, cur_org, Bs @ x, grad=True)
+    for it in range(int(iterations)):
+        vals, grads = first if it == 0 else _sample(cur_ch, cur_inv, cur_org, Bs @ x, grad=True)
         r, G = residuals(vals)
         g = grads * G[:, :, None]
         ok = np.isfinite(r) & np.isfinite(g).all(axis=2)
@@ -628,19 +698,17 @@ def _align_on_controls(x0, faces, reference, ref_ch, ref_inv, ref_org, cur_ch, c
                     rhs_r.append(PrT @ (lam_i * (lap @ field) + (anchor * sc) * field))
         # control-major unknowns: (control, kc)
         rhs = -(grad_c + np.stack(rhs_r, axis=1)).ravel()
-        W = np.concatenate([W, np.zeros((npat, 1))], axis=1)
-        # (np.take keeps the blocks C-contiguous: BSR's product would copy them every time)
-        A = sp.bsr_matrix((np.take(W, block_cols, axis=1).reshape(npat, kc, kc), pat.indices,
-                           pat.indptr), shape=(kc * m, kc * m))
-        dblk = np.take(W[diag_p], block_cols, axis=1).reshape(m, kc, kc)
         with _one_blas_thread():
+            np.matmul(W, expand, out=blocks.reshape(npat, kc * kc))
+            dblk = blocks[diag_p]
             if coarse is None:
                 sol = solve_spd(A.tocsr(), rhs, block=kc, rtol=_RTOL_CONTROLS,
                                 diag_blocks=dblk)
             else:
                 sol = solve_spd_two_level(A, rhs, coarse, block=kc, diag_blocks=dblk,
                                           rtol=_RTOL_CONTROLS,
-                                          coarse_matrix=coarse_galerkin(W, block_cols))
+                                          coarse_matrix=coarse_galerkin(W, expand))
+        del W
         sol = sol.reshape(m, kc).T.ravel()  # block order
         u = Pr @ sol[:3 * m].reshape(3, m).T  # (n, 3)
         step = u - np.einsum("ij,ij->i", u, nv)[:, None] * nv
