@@ -50,6 +50,9 @@ _RTOL_CONTROLS = 1e-3
 # 50 without), its factorization does (0.28 s at 6x, 0.016 s at 12x)
 _COARSE_FACTOR = 12.0
 
+# key spaces up to this size are ranked by a dense table (8 bytes a key), larger by a sort
+_DENSE_KEYS = 1 << 24
+
 __all__ = ["align_to_pattern", "carry_alignment", "pattern_mismatch"]
 
 
@@ -120,7 +123,8 @@ def _blocks_touched(grid: tuple[int, ...], q: np.ndarray, shape: np.ndarray, blk
     the distinct pairs of first and last block of the points (a few thousand for a surface's
     hundreds of thousands of samples)."""
     touched = np.zeros(grid, dtype=bool)
-    q = q[:, np.isfinite(q).all(axis=0)]
+    if not np.isfinite(q.sum()):  # (a NaN or inf anywhere: a copy without those points)
+        q = q[:, np.isfinite(q).all(axis=0)]
     if q.shape[1] == 0:
         return touched
     # floor(clip(floor(v), 0, n - 1) / b) = floor(clip(v, 0, n - 1) / b) for integers n, b
@@ -492,7 +496,10 @@ def _control_points(x: np.ndarray, spacing: float, k: int = 6
     r = dist[:, -1:] * 1.05 + 1e-9 * spacing
     w = np.clip(1.0 - (dist / r) ** 2, 0.0, None) ** 2
     w /= w.sum(axis=1, keepdims=True)
-    return (sp.csr_matrix((w.ravel(), (np.repeat(np.arange(n), kk), idx.ravel())),
+    # CSR from its parts: kk entries a row, sorted
+    o = np.argsort(idx, axis=1)
+    idx, w = np.take_along_axis(idx, o, axis=1), np.take_along_axis(w, o, axis=1)
+    return (sp.csr_matrix((w.ravel(), idx.ravel(), np.arange(0, n * kk + 1, kk)),
                           shape=(n, m)), ctrl)
 
 
@@ -517,20 +524,28 @@ def _galerkin_map(pat: sp.csr_matrix, key: np.ndarray, pr2: sp.csr_matrix):
     if np.any(np.diff(p2.indptr) != k2):  # pragma: no cover - k controls per control
         raise AssertionError("coarse interpolation with a varying support")
     ci, cw = p2.indices.reshape(m, k2), p2.data.reshape(m, k2)
-    rows, cols = key // m, key % m
 
-    def summing(r, c, n_in):
-        """Entries (r, c) (pattern order) onto (r, coarse of c): the map and its keys."""
-        kk = (r[:, None] * m2 + ci[c]).ravel()
-        out, inv = np.unique(kk, return_inverse=True)
-        q = sp.csr_matrix((cw[c].ravel(), (inv.ravel(), np.repeat(np.arange(n_in), k2))),
-                          shape=(len(out), n_in))
+    def summing(r: np.ndarray, c: np.ndarray, n_rows: int):
+        """Entries (r, c) onto (r, coarse of c), r < n_rows: the map (CSC, ``k2`` entries a
+        column) and the sorted keys ``r * m2 + C`` of its rows."""
+        kk = r[:, None] * m2 + ci[c]
+        if n_rows * m2 <= _DENSE_KEYS:  # distinct keys and their ranks from a dense table
+            present = np.zeros(n_rows * m2, dtype=bool)
+            present[kk] = True
+            out = np.flatnonzero(present)
+            rank = np.zeros(n_rows * m2, dtype=np.int64)
+            rank[out] = np.arange(len(out))
+            inv = rank[kk]
+        else:  # pragma: no cover - a very large mesh
+            out, inv = np.unique(kk, return_inverse=True)
+        q = sp.csc_matrix((cw[c].ravel(), inv.ravel(), np.arange(0, kk.size + 1, k2)),
+                          shape=(len(out), len(r)))
         return q, out
 
-    q1, k1 = summing(rows, cols, len(key))  # (i, J)
-    # then over the rows' coarse controls: (i, J) -> (J, i) -> (J, I), read as (I, J) (the
-    # blocks are symmetric, so is the product)
-    q2, k2_ = summing(k1 % m2, k1 // m2, len(k1))
+    q1, k1 = summing(key // m, key % m, m)  # (i, j) -> (i, J)
+    # then over the rows' coarse controls: (i, J) -> (J, I), read as (I, J) (the blocks are
+    # symmetric, so is the product)
+    q2, k2_ = summing(k1 % m2, k1 // m2, m2)
     rr, cc = k2_ // m2, k2_ % m2
     indptr = np.searchsorted(rr, np.arange(m2 + 1))
     n2 = len(k2_)
