@@ -42,8 +42,10 @@ from .mesh import Mesh
 _RTOL = 1e-4
 
 # the same on the control points: their few unknowns each carry many samples, and a looser
-# step converges within the Gauss-Newton rounds (the same errors on the 5k and 20k spheres)
-_RTOL_CONTROLS = 1e-3
+# step converges within the Gauss-Newton rounds (1e-3 -> 3e-3: CG 19 -> 15 iterations at 86k
+# vertices; median / max errors within 0.001 µm on the 5k and 20k turning spheres and a 22k
+# growing, constricting egg, 0.747 -> 0.742 µm median on the 86k sphere)
+_RTOL_CONTROLS = 3e-3
 
 # spacing of the coarse level of the control-point solve, in control spacings: the CG
 # iterations hardly depend on it (86k vertices, 15.8k controls: 18 at 6x, 19 at 12x, 22 at 16x,
