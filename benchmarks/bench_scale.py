@@ -13,7 +13,9 @@ that one worker) is its own. Four axes, each stage its own line in ``docs/scalin
   slab by slab) are timed apart.
 - ``vertices``: a sphere whose radius grows with the vertex count (edge length ~1.5 µm, a
   real embryo's scale) carrying spots, turned by 2 degrees: wrap (``shrinkwrap``), align
-  (``align_to_pattern``) and project (grid 512, 5 layers) at 5k .. 100k vertices.
+  (``align_to_pattern``, wall and CPU seconds, and its correspondence error against the
+  material points) and project (grid 512, 5 layers) at 5k .. 100k vertices (the count asked
+  for is approximate: 100000 gives 86k vertices, 116000 gives 109k).
 - ``dask`` (asked for by name): the overhead per task of 2 local processes and of a dask
   ``LocalCluster`` of 2 workers (no-op tasks, and tasks returning 0.8 MB), and a Moebius movie
   (independent frames) run with ``--workers 1`` against the cluster.
@@ -208,8 +210,12 @@ def point_vertices(n: int) -> dict:
         loc = SurfaceLocator(target.vertices, target.faces)  # the movie builds it for the wrap
         t_loc = time.perf_counter() - t0
         t0, c0 = time.perf_counter(), time.process_time()
-        _, rep = align_to_pattern(start, vols[1], key, vols[0], target, locator=loc)
+        aligned, rep = align_to_pattern(start, vols[1], key, vols[0], target, locator=loc)
         t_align, c_align = time.perf_counter() - t0, time.process_time() - c0
+        # correspondence error: each vertex against where its material point went
+        truth = mv.positions(mat, 1)
+        err0 = np.linalg.norm(start.vertices - truth, axis=1)
+        err = np.linalg.norm(aligned.vertices - truth, axis=1)
         uvm = cylindrical_uv(wrapped)
         t0 = time.perf_counter()
         project(uvm, vols[1], offsets=(-2, -1, 0, 1, 2), grid=512)
@@ -218,6 +224,9 @@ def point_vertices(n: int) -> dict:
         mv.volumes[0].shape), "generate_s": gen, "wrap_s": t_wrap, "align_s": t_align,
         "project_s": t_proj, "align_samples": rep["samples"], "align_cpu_s": c_align,
         "align_locator_s": t_loc, "align_controls": rep.get("controls"),
+        "align_start_err_median_um": float(np.median(err0)),
+        "align_err_median_um": float(np.median(err)),
+        "align_err_p95_um": float(np.percentile(err, 95)), "align_err_max_um": float(err.max()),
         "target_vertices": target.n_vertices}
 
 
@@ -511,7 +520,11 @@ def main(argv=None) -> int:
                     print(f"vertices {r['vertices']}: wrap {r['wrap_s']:.2f} s, align "
                           f"{r['align_s']:.2f} s ({r['align_cpu_s']:.2f} s CPU, "
                           f"{r['align_controls']} controls; target's locator "
-                          f"{r['align_locator_s']:.2f} s), project {r['project_s']:.2f} s, peak RSS "
+                          f"{r['align_locator_s']:.2f} s; error median / p95 / max "
+                          f"{r['align_err_median_um']:.3f} / {r['align_err_p95_um']:.2f} / "
+                          f"{r['align_err_max_um']:.2f} um from "
+                          f"{r['align_start_err_median_um']:.2f}), project "
+                          f"{r['project_s']:.2f} s, peak RSS "
                           f"{r['peak_rss_mb']:.0f} MB, volume {r['volume_shape']} (load "
                           f"{r['load']})", flush=True)
         if "volume" in axes:
