@@ -55,6 +55,9 @@ _COARSE_FACTOR = 12.0
 # key spaces up to this size are ranked by a dense table (8 bytes a key), larger by a sort
 _DENSE_KEYS = 1 << 24
 
+# samples taken at a time (the sample points follow the mesh, so consecutive ones are near)
+_SAMPLE_CHUNK = 16384
+
 __all__ = ["align_to_pattern", "carry_alignment", "pattern_mismatch"]
 
 
@@ -252,15 +255,21 @@ def _sample(chans, inv_vs, origin, pts: np.ndarray, grad: bool = False):
     vox = ((pts - origin) * inv_vs).T  # (3, k)
     for ch in chans:
         ch.ensure(vox, 2.0 if grad else 1.0)
-    if not grad:
-        return np.stack([sample_trilinear(ch.values, vox) for ch in chans]).astype(np.float64)
-    vals = np.empty((len(chans), vox.shape[1]))
-    g = np.empty(vals.shape + (3,))
-    for c, ch in enumerate(chans):
-        vals[c], diff = _trilinear_and_differences(ch.values, vox)
-        for d in range(3):
-            g[c, :, d] = diff[d] * (0.5 * inv_vs[d])
-    return vals, g
+    k = vox.shape[1]
+    vals = np.empty((len(chans), k))
+    g = np.empty(vals.shape + (3,)) if grad else None
+    # a run of neighbouring points at a time: the corners that their gathers read stay in the
+    # cache from one gather to the next (326k samples: 0.37 -> 0.22 s CPU, the same values)
+    for a in range(0, k, _SAMPLE_CHUNK):
+        part = vox[:, a:a + _SAMPLE_CHUNK]
+        for c, ch in enumerate(chans):
+            if not grad:
+                vals[c, a:a + _SAMPLE_CHUNK] = sample_trilinear(ch.values, part)
+                continue
+            vals[c, a:a + _SAMPLE_CHUNK], diff = _trilinear_and_differences(ch.values, part)
+            for d in range(3):
+                g[c, a:a + _SAMPLE_CHUNK, d] = diff[d] * (0.5 * inv_vs[d])
+    return (vals, g) if grad else vals
 
 
 def _trilinear_and_differences(values: np.ndarray, vox: np.ndarray):
