@@ -76,11 +76,14 @@ def test_each_stage_peak_does_not_grow_with_frames(peaks):
     holding them (a stacked movie, a list of wraps) would add 8 projections and 8 meshes.
     Before the stages read one frame at a time, assembling 8 more frames grew its peak by
     2 MB (8 x 0.3 MB). What remains is per-frame bookkeeping (hashes, reports: ~15 kB a
-    frame); the report also grows by its own text (report.json, the HTML table)."""
+    frame). The report stage also grows by its own content, which lists every frame
+    (report.json, the HTML table, the metric plots: 30-80 kB a frame, depending on what ran
+    before in the process): it must stay under half of what holding the 8 projections would
+    add."""
     frame_bytes = GRID * GRID * LAYERS * 4  # one frame's float32 projection: 0.3 MB
     growth = {s: peaks[18][s] - peaks[10][s] for s in STAGES}
     assert all(g < frame_bytes / 2 for s, g in growth.items() if s != "report"), growth
-    assert growth["report"] < frame_bytes, growth
+    assert growth["report"] < 8 * frame_bytes / 2, growth
 
 
 def test_run_leaves_no_temporary_wraps_and_reads_meshes_back(tmp_path):
