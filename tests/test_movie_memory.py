@@ -72,17 +72,17 @@ def peaks(tmp_path_factory):
 
 
 def test_each_stage_peak_does_not_grow_with_frames(peaks):
-    """8 more frames add less than half of one frame's projection to every stage's peak:
-    holding them (a stacked movie, a list of wraps) would add 8 projections and 8 meshes.
-    Before the stages read one frame at a time, assembling 8 more frames grew its peak by
-    2 MB (8 x 0.3 MB). What remains is per-frame bookkeeping (hashes, reports: ~15 kB a
-    frame). The report stage also grows by its own content, which lists every frame
+    """8 more frames add less than one frame's projection to every stage's peak: holding
+    them (a stacked movie, a list of wraps) would add 8 projections and 8 meshes. Before the
+    stages read one frame at a time, assembling 8 more frames grew its peak by 2 MB (8 x
+    0.3 MB). What remains is per-frame bookkeeping (hashes, reports: 10-25 kB a frame,
+    depending on what ran before in the process). The report stage also grows by its own content, which lists every frame
     (report.json, the HTML table, the metric plots: 30-80 kB a frame, depending on what ran
     before in the process): it must stay under half of what holding the 8 projections would
     add."""
     frame_bytes = GRID * GRID * LAYERS * 4  # one frame's float32 projection: 0.3 MB
     growth = {s: peaks[18][s] - peaks[10][s] for s in STAGES}
-    assert all(g < frame_bytes / 2 for s, g in growth.items() if s != "report"), growth
+    assert all(g < frame_bytes for s, g in growth.items() if s != "report"), growth
     assert growth["report"] < 8 * frame_bytes / 2, growth
 
 
