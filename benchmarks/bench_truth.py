@@ -5,6 +5,7 @@ Movies (``tissuecarto.synthetic.truth``, 8 frames of ``../shared/data/real/embry
 
 * ``roll``: a roll about the long axis, 5° a frame (rigid);
 * ``turn``: a turn in the image plane, 5° a frame (rigid);
+* ``jump``: ``roll`` plus 30° more of roll arriving in one frame (frame 4 of 8; rigid);
 * ``bend``: a bend to 60° and a 35 % waist at frame 7, 1°/frame roll, small drift;
 * ``growth``: anisotropic growth (+3 %/frame along the long axis, +1 % across);
 * ``holes``: ``roll`` with two holes cut in the targets of frames 2 and 5.
@@ -44,7 +45,7 @@ from tissuecarto.io import read_mesh
 from tissuecarto.movie import run_movie
 from tissuecarto.synthetic.truth import truth_movie
 
-MOVIES = {"roll": ("roll", ()), "turn": ("turn", ()), "bend": ("bend", ()),
+MOVIES = {"roll": ("roll", ()), "jump": ("jump", ()), "turn": ("turn", ()), "bend": ("bend", ()),
           "growth": ("growth", ()), "holes": ("roll", (2, 5))}
 REGIMES = ("fixed", "rigid", "shrinkwrap", "moebius", "auto")
 GRID = 256

@@ -18,9 +18,10 @@ vertices and the forward image of the keyframe vertex it carries
 
 Motions (:class:`Roll`, :class:`Turn`, :class:`Shift`, :class:`Growth`, :class:`Constrict`,
 :class:`Bend`) act on coordinates centred on the tissue's centroid; each is linear in the
-normalized time ``s`` in [0, 1] and has an exact inverse. :data:`KINDS` names the movies of the
-truth suite: ``roll`` and ``turn`` (rigid), ``bend`` (a bend up to 60° with a 35 % waist, a
-1°/frame roll and a small drift) and ``growth`` (anisotropic).
+normalized time ``s`` in [0, 1] and has an exact inverse (:class:`Jump` makes one arrive in a
+single frame). :data:`KINDS` names the movies of the truth suite: ``roll`` and ``turn``
+(rigid), ``jump`` (the roll with 30° more arriving in one frame), ``bend`` (a bend up to 60°
+with a 35 % waist, a 1°/frame roll and a small drift) and ``growth`` (anisotropic).
 
 Conventions: mesh column ``i`` is volume axis ``i`` (z, y, x), coordinates in µm; the long axis
 of the tissue is ``long_axis`` (1 = y for the embryo).
@@ -44,6 +45,7 @@ __all__ = [
     "Bend",
     "Constrict",
     "Growth",
+    "Jump",
     "Roll",
     "Shift",
     "TruthMovie",
@@ -199,6 +201,33 @@ class Bend:
         return out
 
 
+@dataclass(frozen=True)
+class Jump:
+    """A motion that arrives in one frame: ``step`` (a motion above) is not applied before the
+    normalized time ``at`` and applied in full (``s = 1``) from ``at`` on.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> j = Jump(Roll(90.0), at=0.5)
+    >>> q = np.array([[1.0, 0.0, 0.0]])
+    >>> np.round(j.forward(q, 0.4), 6), np.round(j.forward(q, 0.5), 6)
+    (array([[1., 0., 0.]]), array([[0., 0., 1.]]))
+    """
+
+    step: object
+    at: float
+
+    def _s(self, s):
+        return 1.0 if s >= self.at - 1e-9 else 0.0
+
+    def forward(self, q, s):
+        return self.step.forward(q, self._s(s))
+
+    def inverse(self, q, s):
+        return self.step.inverse(q, self._s(s))
+
+
 def _forward(steps: Sequence, q: np.ndarray, s: float) -> np.ndarray:
     for step in steps:
         q = step.forward(q, s)
@@ -222,6 +251,8 @@ KINDS: dict[str, str] = {
     "bend": "non-rigid: a bend to 60° and a 35 % waist at the last frame, a 1°/frame roll "
             "and a small drift",
     "growth": "anisotropic growth: the long axis +3 %, the cross-section +1 % a frame",
+    "jump": "rigid: the roll movie plus 30° more of roll arriving in one frame (frame T // 2; "
+            "about 21 px of a 256-px cylindrical map of the embryo)",
 }
 
 
@@ -234,6 +265,8 @@ def _steps(kind: str, n_frames: int, rate: float, length: float) -> tuple:
     if kind == "bend":
         return (Constrict(0.35, 0.12 * length), Bend(60.0, length), Roll(1.0 * span),
                 Shift((0.0, 0.5 * span, 0.3 * span)))
+    if kind == "jump":
+        return (Roll(rate * span), Jump(Roll(30.0), at=(n_frames // 2) / span))
     if kind == "growth":
         return (Growth((1.0 + 0.01 * span, 1.0 + 0.03 * span, 1.0 + 0.01 * span)),)
     raise ValueError(f"unknown truth movie kind {kind!r}; choose from {sorted(KINDS)}")
@@ -449,7 +482,7 @@ def truth_movie(kind: str = "roll", n_frames: int = 8, rate: float = 5.0, *,
 
     Parameters
     ----------
-    kind : {'roll', 'turn', 'bend', 'growth'}
+    kind : {'roll', 'turn', 'jump', 'bend', 'growth'}
         The motion (:data:`KINDS`).
     n_frames : int
         Frames T (the motion's end is reached at frame T - 1).
