@@ -51,6 +51,13 @@ __all__ = ["track_in_volume"]
 #: A vertex moved more than this many times the median move (and two grid voxels) is held back.
 HOLD = 3.0
 
+#: The global turn (:func:`tissuecarto.image.capture.rotation_search`) is adopted as the flow's
+#: start only when its surface-pattern mismatch is below this share of the warm start's.
+ADOPT = 0.5
+
+#: Vertices scored in the global turn's search at most (every k-th vertex).
+SEARCH_VERTICES = 2000
+
 #: Working-grid voxels at most (about 12 bytes of fields and images each, times a few copies).
 MAX_VOXELS = 2_500_000
 
@@ -170,7 +177,8 @@ def _band_mismatch(ref: np.ndarray, moved: np.ndarray, band: np.ndarray) -> floa
 def track_in_volume(mesh: Mesh, volume, reference: Mesh, reference_volume,
                     target: Mesh | None = None, *, passes: int = 2, window: float = 4.0,
                     max_voxels: int = MAX_VOXELS, channels=None,
-                    locator: SurfaceLocator | None = None) -> tuple[Mesh, dict]:
+                    locator: SurfaceLocator | None = None, search: bool = True
+                    ) -> tuple[Mesh, dict]:
     """Carry ``reference``'s vertices into this frame by a 3D registration of the volumes,
     starting from ``mesh``; see the module's docstring.
 
@@ -243,14 +251,24 @@ def track_in_volume(mesh: Mesh, volume, reference: Mesh, reference_volume,
     field, weight = _extend(vox_ref, (x_start - x_ref) / h, shape)
     # the layer around the surface (a few voxels), where the mismatch is measured
     band = weight > 0.05 * float(np.median(weight[weight > 0]))
+    loc = None
+    if target is not None:
+        loc = locator or SurfaceLocator(target.vertices, target.faces)
 
-    # the frame's volume, on a grid that holds the displaced box too
-    shift = (x_start - x_ref)
-    lo_m = np.minimum(origin, origin + shift.min(axis=0) - 2 * h)
-    hi_m = np.maximum(origin + (shape - 1) * h, origin + (shape - 1) * h + shift.max(axis=0)
-                      + 2 * h)
-    shape_m = np.ceil((hi_m - lo_m) / h).astype(int) + 1
-    cur_img = _resampled(volume, lo_m, h, shape_m, channels)
+    def frame_image(x: np.ndarray):
+        # the frame's volume, on a grid that holds the box displaced by the wrap ``x`` (and
+        # the target's box, where a turned wrap may go)
+        shift = x - x_ref
+        lo_m = np.minimum(origin, origin + shift.min(axis=0) - 2 * h)
+        hi_m = np.maximum(origin + (shape - 1) * h,
+                          origin + (shape - 1) * h + shift.max(axis=0) + 2 * h)
+        if target is not None:
+            lo_m = np.minimum(lo_m, np.asarray(target.vertices).min(axis=0) - 2 * h)
+            hi_m = np.maximum(hi_m, np.asarray(target.vertices).max(axis=0) + 2 * h)
+        shape_m = np.ceil((hi_m - lo_m) / h).astype(int) + 1
+        return lo_m, _resampled(volume, lo_m, h, shape_m, channels)
+
+    lo_m, cur_img = frame_image(x_start)
     grid = np.indices(tuple(int(s) for s in shape), dtype=np.float32)
     off = ((origin - lo_m) / h).astype(np.float32)[:, None, None, None]
 
@@ -261,6 +279,38 @@ def track_in_volume(mesh: Mesh, volume, reference: Mesh, reference_volume,
 
     start_mis = _band_mismatch(ref_img, pulled_back(field), band)
     D = field
+    x_begin = x_start  # where the flow starts (the turned wrap when the search found one)
+    report: dict = {}
+    if search:
+        # a global step first: the rigid turn of the wrap that best matches the reference's
+        # surface pattern (a slide of more than the flow's capture range, e.g. a roll that
+        # arrived in one frame), adopted only when it clearly lowers the mismatch
+        from .capture import rigid_fit, rotation_search, surface_mismatch
+
+        # scored on at most SEARCH_VERTICES vertices, spread over the wrap
+        index = np.arange(0, len(x_ref), max(1, -(-len(x_ref) // SEARCH_VERTICES)))
+        score = surface_mismatch(reference, ref_img, origin, cur_img, lo_m, h, index)
+        # two bases: the start itself (its own shape) and the reference rigidly fitted onto
+        # it (the reference's shape, where the start was put on the surface from a wrong pose)
+        fitted, rot = rigid_fit(x_ref, x_start)
+        n_ref = reference.vertex_normals
+        same = np.array_equal(np.asarray(mesh.faces), np.asarray(reference.faces))
+        bases = [x_start, fitted]
+        normals = [mesh.vertex_normals if same else n_ref @ rot.T, n_ref @ rot.T]
+        found = rotation_search(bases, score, target, normals=normals, index=index,
+                                locator=loc)
+        adopted = found["mismatch"] < ADOPT * found["mismatch_start"]
+        report["search"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                            for k, v in found.items() if k != "vertices"}
+        report["search"]["adopted"] = bool(adopted)
+        if adopted:
+            x_begin = found["vertices"]
+            D = _extend(vox_ref, (x_begin - x_ref) / h, shape)[0]
+            lo_new, img_new = frame_image(x_begin)
+            if not np.array_equal(lo_new, lo_m) or img_new.shape != cur_img.shape:
+                lo_m, cur_img = lo_new, img_new
+                off = ((origin - lo_m) / h).astype(np.float32)[:, None, None, None]
+                start_mis = _band_mismatch(ref_img, pulled_back(field), band)
     for _ in range(max(int(passes), 1)):
         r = optical_flow_ilk(ref_img, pulled_back(D), radius=max(round(window), 1),
                              num_warp=10, gaussian=True, prefilter=False).astype(np.float32)
@@ -270,19 +320,18 @@ def track_in_volume(mesh: Mesh, volume, reference: Mesh, reference_volume,
     x = x_ref + _sample_field(D, vox_ref) * h
     # a vertex the flow took much further than the others (a place without texture, an
     # image edge) is held back to that bound
-    step = x - x_start
+    step = x - x_begin
     length = np.linalg.norm(step, axis=1)
     bound = max(2.0 * h, HOLD * float(np.median(length)))
     over = length > bound
-    x[over] = x_start[over] + step[over] * (bound / length[over])[:, None]
-    if target is not None:
-        loc = locator or SurfaceLocator(target.vertices, target.faces)
+    x[over] = x_begin[over] + step[over] * (bound / length[over])[:, None]
+    if loc is not None:
         x = loc.query(x)[2]
     moved = np.linalg.norm(x - x_start, axis=1)
-    report = {"spacing_um": float(h), "grid": [int(s) for s in shape], "passes": int(passes),
-              "mismatch_start": float(start_mis), "mismatch_end": float(end_mis),
-              "moved_median": float(np.median(moved)), "moved_max": float(moved.max()),
-              "held": int(np.count_nonzero(over))}
+    report.update({"spacing_um": float(h), "grid": [int(s) for s in shape],
+                   "passes": int(passes), "mismatch_start": float(start_mis),
+                   "mismatch_end": float(end_mis), "moved_median": float(np.median(moved)),
+                   "moved_max": float(moved.max()), "held": int(np.count_nonzero(over))})
     kept = end_mis < start_mis
     report["kept"] = bool(kept)
     if not kept:
