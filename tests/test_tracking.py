@@ -53,9 +53,10 @@ def test_tracking_keeps_a_right_wrap_and_refuses_a_worse_one(turning_sphere):
     mv = turning_sphere
     key = mv.meshes[0]
     vol0 = Volume(mv.volumes[0], tuple(mv.voxel_size))
-    # nothing moved: nothing may move
+    # nothing moved: nothing may move (and the global turn is not adopted)
     out, rep = track_in_volume(key, vol0, key, vol0, key)
     assert np.linalg.norm(out.vertices - key.vertices, axis=1).max() < 0.3
+    assert not rep["search"]["adopted"]
     # an image with no relation to the reference: whatever the flow finds, the wrap that
     # comes back never matches worse than the start
     noise = Volume(np.random.default_rng(0).random(mv.volumes[0].shape, dtype=np.float32),
@@ -76,3 +77,48 @@ def test_a_big_volume_is_tracked_on_a_coarser_grid(turning_sphere):
     assert rep["spacing_um"] > 1.5 and np.prod(rep["grid"]) <= 60_000
     # a 2.3 µm grid, still following the turn: measured 0.13 µm of 3.6
     assert np.median(_errors(mv, out)) < 0.1 * np.median(_errors(mv, key))
+
+
+@pytest.fixture(scope="module")
+def rolling_ellipsoid():
+    # an ellipsoid (90 x 50 x 50 µm, round in cross-section) rolled about its long axis by
+    # 30 degrees in one frame: the surface does not change, the spots slide 13 µm, about 21 px
+    # of a 256-px cylindrical map
+    return synthetic_movie(shape="ellipsoid", deformation=[Rigid(axis=(1, 0, 0), angle=30.0)],
+                           n_frames=2, n_vertices=2000, channels=("spots",), n_spots=300,
+                           voxel_size=(1.0, 1.0, 1.0), seed=3)
+
+
+def _roll_px(a, b, grid=256):
+    # the roll (px of a `grid`-px cylindrical map about the long axis, column 0) between two
+    # point sets about the ellipsoid's axis through the origin
+    ang = np.arctan2(b[:, 1], b[:, 2]) - np.arctan2(a[:, 1], a[:, 2])
+    return np.abs((ang + np.pi) % (2 * np.pi) - np.pi) / (2 * np.pi) * grid
+
+
+def test_a_slide_of_20_px_in_one_frame_is_captured(rolling_ellipsoid):
+    mv = rolling_ellipsoid
+    key = mv.meshes[0]
+    vols = [Volume(v, tuple(mv.voxel_size)) for v in mv.volumes]
+    target = mv.reference_mesh(1)
+    start = key.with_vertices(SurfaceLocator(target.vertices, target.faces).query(
+        key.vertices)[2])
+    truth = mv.positions(mv.material_points(key.vertices, 0), 1)
+    centre = key.vertices.mean(axis=0)
+    # the warm start is the whole slide away: >= 20 px on the map (measured 21.3)
+    assert np.median(_roll_px(start.vertices - centre, truth - centre)) >= 20.0
+    err0 = _errors(mv, start)
+    out, rep = track_in_volume(start, vols[1], key, vols[0], target, max_voxels=150_000)
+    err1 = _errors(mv, out)
+    # the global turn found the roll and the flow refined it; voxels are 1 µm, the grid
+    # 1.3 µm. Measured: 11.6 / 12.9 µm -> 0.08 / 0.20 µm (the flow alone: 11.5 / 17.0)
+    assert rep["search"]["adopted"] and rep["kept"]
+    assert abs(np.linalg.norm(rep["search"]["rotvec_deg"]) - 30.0) < 3.0
+    assert np.median(err0) > 10.0
+    assert np.median(err1) <= 0.5 and np.percentile(err1, 95) <= 1.5, (
+        np.median(err1), np.percentile(err1, 95))
+    # without the global step the flow alone does not capture it
+    out_local, _ = track_in_volume(start, vols[1], key, vols[0], target, max_voxels=150_000,
+                                   search=False)
+    assert np.median(_errors(mv, out_local)) > 5.0
+

@@ -17,13 +17,20 @@ How ``D`` is found:
    everywhere plus the vertices' residual from it, spread by normalized Gaussian convolution,
    so that the layers beside the surface move with it and the inside moves smoothly. A chained wrap starts from the previous frame's result, so what is left to
    find is one frame's motion, not the whole movie's.
-2. **Residual flow against the reference.** The frame's volume is pulled back through ``D``
+2. **A global turn first** (``search``): the flow's capture range is a few voxels, about a
+   frame's motion, and a slide that arrives in one frame (a roll of a nearly round body by
+   30°, a large turn) is more. :func:`tissuecarto.image.capture.rotation_search` turns the
+   wrap (and the reference rigidly fitted onto it) about its centroid, puts it on the
+   frame's surface and scores the image sampled on it against the reference's surface
+   pattern; the best turn becomes the flow's start when it at least halves that mismatch
+   (:data:`ADOPT`), so a right warm start is left alone.
+3. **Residual flow against the reference.** The frame's volume is pulled back through ``D``
    and the residual motion between it and the reference's volume is found by iterative
    Lucas–Kanade optical flow in 3D (:func:`skimage.registration.optical_flow_ilk`, coarse to
    fine, Gaussian windows), then composed into ``D``: ``D <- r + D(x + r)``. Each frame is
    registered against the reference itself, not the previous frame, so errors do not add up
    along the movie.
-3. **On the surface.** A vertex moved more than three times the median move (at least two
+4. **On the surface.** A vertex moved more than three times the median move (at least two
    grid voxels) is held back to that bound; carried vertices are projected onto the frame's
    surface; the
    registration is kept only if it lowers the image mismatch in a band around the surface
@@ -207,6 +214,8 @@ def track_in_volume(mesh: Mesh, volume, reference: Mesh, reference_volume,
         The channels used (default all, averaged after normalization).
     locator : SurfaceLocator, optional
         Of ``target``, if already built.
+    search : bool
+        Look for a global turn before the flow (step 2 of the module's docstring).
 
     Returns
     -------
@@ -219,7 +228,10 @@ def track_in_volume(mesh: Mesh, volume, reference: Mesh, reference_volume,
         ``moved_median`` / ``moved_max`` (µm, from the start), ``held`` (vertices the flow
         took more than three times the median move, at least two grid voxels, held back to
         that bound), ``kept`` (True: the carried
-        wrap; False: the start, with ``reason``), ``seconds``.
+        wrap; False: the start, with ``reason``), ``seconds``; with ``search``, ``search``:
+        the global turn's ``rotvec_deg``, ``base`` (0: the start turned, 1: the reference
+        fitted onto it), ``mismatch_start`` / ``mismatch`` (its surface-pattern mismatch
+        before and after), ``evaluations``, ``seconds``, ``adopted``.
 
     Examples
     --------
