@@ -5,7 +5,7 @@ The dense registration of :mod:`tissuecarto.image.tracking` starts from a warm s
 captures about a frame's motion (a few voxels). A slide that arrives in one frame, a roll of a
 nearly round body by 30° or a large turn, is more than that, and geometry alone cannot show
 it. :func:`rotation_search` looks for it first: the wrap is turned about its centroid, about
-its principal axes, and put back on the frame's surface; each candidate is scored by the
+its long axis and two axes across it, and put back on the frame's surface; each candidate is scored by the
 normalized cross-correlation of the image sampled on it (a few layers along the normals)
 against the reference's image sampled on the reference's vertices. A coarse scan of rolls
 about the long axis comes first (the motion the surface cannot see), then a compass search
@@ -119,6 +119,19 @@ def rigid_fit(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.nd
     return (source - cs) @ rot.T + ct, rot
 
 
+def _axes(points: np.ndarray) -> np.ndarray:
+    """(3, 3) rows: the long axis of centred ``points`` (the principal axis of largest
+    extent, its largest component positive), then two axes across it fixed by the
+    coordinate axes, not by the principal axes, which are arbitrary in a round cross-section
+    (so the search does not depend on the LAPACK kernel)."""
+    vals, vecs = np.linalg.eigh(np.cov(points.T))
+    long = vecs[:, int(np.argmax(vals))]
+    long = long * np.sign(long[int(np.argmax(np.abs(long)))])
+    across = np.cross(long, np.eye(3)[int(np.argmin(np.abs(long)))])
+    across /= np.linalg.norm(across)
+    return np.stack([long, across, np.cross(long, across)])
+
+
 def rotation_search(bases: Sequence[np.ndarray], score: Callable, target: Mesh | None = None,
                     *, normals: Sequence[np.ndarray] | None = None,
                     index: np.ndarray | None = None,
@@ -132,7 +145,7 @@ def rotation_search(bases: Sequence[np.ndarray], score: Callable, target: Mesh |
     ``target``, put on ``target``'s surface (closest points); their normals are the base's
     turned. For each base: a scan of rolls about its long axis (the principal axis of largest
     extent), ``-roll_range`` to ``roll_range`` degrees every ``roll_step``, and of turns about
-    the two other principal axes, ``-turn_range`` to ``turn_range``. Then, from the best
+    two axes across it, ``-turn_range`` to ``turn_range``. Then, from the best
     candidate so far, a compass search over the three axes: the best of the six moves by
     ``step`` degrees is taken while it lowers the score, else the step is halved, down to
     ``min_step``.
@@ -182,7 +195,7 @@ def rotation_search(bases: Sequence[np.ndarray], score: Callable, target: Mesh |
     for b, base in enumerate(bases):
         x0 = np.asarray(base, dtype=np.float64)
         c = x0.mean(axis=0)
-        axes = np.linalg.eigh(np.cov((x0 - c).T))[1].T[::-1]  # long axis first
+        axes = _axes(x0 - c)
         nb = np.zeros((n_all, 3)) if normals is None else np.asarray(normals[b], float)
         frames.append((x0, c, axes, nb))
     cache: dict[tuple, float] = {}
