@@ -7,7 +7,10 @@ Movies (``tissuecarto.synthetic.truth``, 8 frames of ``../shared/data/real/embry
 * ``turn``: a turn in the image plane, 5° a frame (rigid);
 * ``bend``: a bend to 60° and a 35 % waist at frame 7, 1°/frame roll, small drift;
 * ``growth``: anisotropic growth (+3 %/frame along the long axis, +1 % across);
-* ``holes``: ``roll`` with two holes cut in the targets of frames 2 and 5.
+* ``holes``: ``roll`` with two holes cut in the targets of frames 2 and 5;
+* ``organoid``: the organoid stack (``organoid_small.tif``, beta-catenin, every other plane:
+  6.7 µm planes against 3.4 µm pixels) rolled 5° a frame, 5 frames; errors in its coarsest
+  voxel (6.7 µm).
 
 Each movie is written as a movie folder with README's TOML and run with ``run_movie`` for
 each regime (fixed, rigid, shrinkwrap, moebius, auto). Printed per frame: the true material
@@ -42,10 +45,13 @@ import numpy as np
 from tissuecarto.config import load_config
 from tissuecarto.io import read_mesh
 from tissuecarto.movie import run_movie
-from tissuecarto.synthetic.truth import truth_movie
+from tissuecarto.synthetic.truth import load_organoid, truth_movie
 
 MOVIES = {"roll": ("roll", ()), "turn": ("turn", ()), "bend": ("bend", ()),
-          "growth": ("growth", ()), "holes": ("roll", (2, 5))}
+          "growth": ("growth", ()), "holes": ("roll", (2, 5)), "organoid": ("roll", ())}
+#: The organoid (anisotropic voxels) keeps to 5 frames: its thin disk, rolled further, no
+#: longer segments as one closed surface of genus 0 (a tunnel opens through it)
+ORGANOID_FRAMES = 5
 REGIMES = ("fixed", "rigid", "shrinkwrap", "moebius", "auto")
 GRID = 256
 
@@ -93,7 +99,7 @@ def main() -> int:
     ap.add_argument("--movies", default=",".join(MOVIES))
     ap.add_argument("--regimes", default=",".join(REGIMES))
     ap.add_argument("--reference", action="store_true")
-    ap.add_argument("--refvenv", default="/tmp/refvenv")
+    ap.add_argument("--refvenv", default=os.environ.get("TISSUECARTO_REFVENV", "/work/refvenv"))
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -104,12 +110,17 @@ def main() -> int:
         for name in args.movies.split(","):
             kind, holes = MOVIES[name]
             t0 = time.perf_counter()
-            mv = truth_movie(kind, n_frames=args.frames, rate=5.0, holes=holes)
+            if name == "organoid":  # every other plane: 6.7 µm planes, 3.4 µm pixels
+                vol, vs = load_organoid(z_step=2)
+                mv = truth_movie(kind, n_frames=min(args.frames, ORGANOID_FRAMES), rate=5.0,
+                                 volume=vol, voxel_size=vs, long_axis=1)
+            else:
+                mv = truth_movie(kind, n_frames=args.frames, rate=5.0, holes=holes)
             voxel = float(mv.voxel_size.max())
-            print(f"\n== {name}: {kind}, {args.frames} frames, holes in {list(holes)}, "
+            print(f"\n== {name}: {kind}, {mv.n_frames} frames, holes in {list(holes)}, "
                   f"built in {time.perf_counter() - t0:.1f} s; vertices "
                   f"{[m.n_vertices for m in mv.meshes]}", flush=True)
-            regimes = args.regimes.split(",") + (["reference"] if args.reference else [])
+            regimes = [r for r in args.regimes.split(",") if r] + (["reference"] if args.reference else [])
             for regime in regimes:
                 folder = Path(tmp) / f"{name}-{regime}"
                 toml = mv.write(folder, regime="shrinkwrap" if regime == "reference"

@@ -76,3 +76,36 @@ def test_a_big_volume_is_tracked_on_a_coarser_grid(turning_sphere):
     assert rep["spacing_um"] > 1.5 and np.prod(rep["grid"]) <= 60_000
     # a 2.3 µm grid, still following the turn: measured 0.13 µm of 3.6
     assert np.median(_errors(mv, out)) < 0.1 * np.median(_errors(mv, key))
+
+
+# --------------------------------------------------------------------------------------------
+# anisotropic voxels: the published organoid stack (6.7 µm planes against 3.4 µm pixels)
+# --------------------------------------------------------------------------------------------
+
+def test_tracking_follows_a_turn_in_an_anisotropic_real_stack():
+    truth = pytest.importorskip("tissuecarto.synthetic.truth")
+    try:
+        vol, vs = truth.load_organoid(z_step=2)
+    except FileNotFoundError as exc:
+        pytest.skip(f"needs ../shared/data/real (the organoid stack): {exc}")
+    assert vs[0] > 1.9 * vs[1]  # every other plane: anisotropic voxels
+    # the organoid is a flat disk, nearly round in the image plane (321 x 306 µm): a turn
+    # about z is almost invisible to the surface, only the cell outlines show it
+    mv = truth.truth_movie("turn", n_frames=2, rate=6.0, volume=vol, voxel_size=vs,
+                           long_axis=1, pad=(3, 8, 8))
+    vols = [Volume(v, tuple(mv.voxel_size)) for v in mv.volumes]
+    key, target = mv.keyframe, mv.meshes[1]
+    start = key.with_vertices(SurfaceLocator(target.vertices, target.faces).query(
+        key.vertices)[2])
+    true = mv.forward(key.vertices, 1)
+    err0 = np.linalg.norm(start.vertices - true, axis=1)
+    out, rep = track_in_volume(start, vols[1], key, vols[0], target)
+    err1 = np.linalg.norm(out.vertices - true, axis=1)
+    # the working grid has the finest voxel size, not the planes' spacing
+    assert rep["spacing_um"] == pytest.approx(vs[1], rel=1e-6)
+    assert rep["kept"]
+    # measured: 11.5 / 16.3 µm -> 1.03 / 3.60 µm median / p95 (1.93 / 6.56 on a grid of the
+    # planes' 6.7 µm spacing)
+    assert np.median(err0) > 8.0
+    assert np.median(err1) < 0.5 * vs[1], (np.median(err0), np.median(err1))
+    assert np.percentile(err1, 95) < 1.5 * vs[1]

@@ -50,12 +50,14 @@ __all__ = [
     "Turn",
     "cut_holes",
     "load_embryo",
+    "load_organoid",
     "truth_movie",
     "write_truth_movie",
 ]
 
 EMBRYO = "embryo_tiny.tif"
 EMBRYO_VOXEL_UM = 4.2
+ORGANOID = "organoid_small.tif"
 
 
 # --------------------------------------------------------------------------------------------
@@ -253,6 +255,37 @@ def load_embryo(folder: str | os.PathLike | None = None) -> tuple[np.ndarray, np
                                 "shared/data/real/README.md)")
     return (tifffile.imread(path).astype(np.float32),
             np.full(3, EMBRYO_VOXEL_UM, dtype=np.float64))
+
+
+def load_organoid(folder: str | os.PathLike | None = None, channel: int = 1,
+                  z_step: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """The published organoid stack, one channel as float32 (z, y, x), and its voxel size.
+
+    ``organoid_small.tif`` is an ImageJ hyperstack (z, c, y, x) = (31, 2, 114, 114): channel 0
+    DAPI, channel 1 beta-catenin (cell outlines, the default), 3.41 µm pixels and 3.34 µm
+    planes, read from the file's own calibration. ``z_step`` keeps every ``z_step``-th plane,
+    so that the voxels are anisotropic as in a light-sheet or a fast confocal movie (2: 6.7
+    µm planes against 3.4 µm pixels). Looked up like :func:`load_embryo`.
+
+    Returns
+    -------
+    volume : (z, y, x) float32
+    voxel_size : (3,) float64
+        µm, (z, y, x).
+    """
+    import tifffile
+
+    path = Path(folder) / ORGANOID if folder is not None else _real_data() / ORGANOID
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: the organoid stack is not there (see "
+                                "shared/data/real/README.md)")
+    with tifffile.TiffFile(path) as tif:
+        data = tif.asarray()
+        spacing = float(tif.imagej_metadata["spacing"])
+        xres = tif.pages[0].tags["XResolution"].value
+        yres = tif.pages[0].tags["YResolution"].value
+    vs = np.array([spacing * z_step, yres[1] / yres[0], xres[1] / xres[0]], dtype=np.float64)
+    return np.ascontiguousarray(data[::z_step, channel], dtype=np.float32), vs
 
 
 def _real_data() -> Path:
