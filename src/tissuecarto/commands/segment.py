@@ -137,10 +137,11 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _closings(seg, target: str) -> list[float]:
-    """The closing radii (µm) tried when a mesh has the wrong topology: 1-4 voxel sides
-    (a hair more, so that the ellipsoid holds that many voxels along the largest side)."""
-    v = 1.01 * float(max(seg.voxel_size))
-    return [k * v for k in (1, 2, 3, 4)] if target == "solid" else [k * v for k in (2, 3, 4, 6)]
+    """The closing radii (µm) tried when a mesh has the wrong topology
+    (:func:`tissuecarto.image.segmentation.closing_radii`)."""
+    from ..image.segmentation import closing_radii
+
+    return closing_radii(seg.voxel_size, target)
 
 
 def _mesh(seg, args, name: str, closing, target: str | None = None):

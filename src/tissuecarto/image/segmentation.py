@@ -56,6 +56,7 @@ __all__ = [
     "SegmentationError",
     "TopologyWarning",
     "border_contact",
+    "closing_radii",
     "iter_segment_movie",
     "mask_pieces",
     "mesh_from_segmentation",
@@ -1027,6 +1028,21 @@ def mesh_from_segmentation(mask, voxel_size: Sequence[float] | None = None, *,
         out = out.replace(faces=out.faces[:, [0, 2, 1]])
     _check_topology(out, genus, check)
     return out
+
+
+def closing_radii(voxel_size: Sequence[float], target: Target = "solid") -> list[float]:
+    """The closing radii (µm) to try, smallest first, when a segmentation's mesh has the wrong
+    topology (tunnels through a solid, gaps in a sheet): 1-4 voxel sides for a solid, 2-6
+    for a sheet, a hair more than whole voxels so that the ellipsoid holds that many voxels
+    along the largest side.
+
+    Examples
+    --------
+    >>> [round(r, 2) for r in closing_radii((2.0, 1.0, 1.0))]
+    [2.02, 4.04, 6.06, 8.08]
+    """
+    v = 1.01 * float(max(voxel_size))
+    return [k * v for k in ((1, 2, 3, 4) if target == "solid" else (2, 3, 4, 6))]
 
 
 def topology_problems(mesh: Mesh, genus: int | None = 0) -> list[str]:
