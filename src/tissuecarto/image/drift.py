@@ -33,14 +33,15 @@ against its previous frame and against its keyframe.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import fft as scipy_fft  # batched small FFTs: several times numpy's speed
 
-__all__ = ["DriftStats", "PatchShifts", "coarse_to_fine_shifts", "global_shift", "image_drift",
-           "measured_share", "movie_drift", "noise_sigma", "patch_shifts", "seam_periodic",
-           "summarize_shifts"]
+__all__ = ["MIN_SHARE", "MIN_SHARE_COARSE", "DriftStats", "PatchShifts", "coarse_to_fine_shifts", "drift_verdict",
+           "global_shift", "image_drift", "measured_share", "movie_drift", "noise_sigma",
+           "patch_shifts", "refine_shifts", "seam_periodic", "summarize_shifts"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,6 +111,42 @@ class PatchShifts:
         """(k,) float64, shift lengths in px of the used patches."""
         return np.linalg.norm(self.shifts[self.used], axis=1)
 
+    def field_at(self, points: np.ndarray, smooth: bool = True) -> np.ndarray:
+        """(k, 2) displacement (rows, cols) px read at ``points`` (k, 2) (row, col px) by
+        bilinear interpolation on the patch grid, of the 3 x 3 median field
+        (:meth:`smoothed`; the patches' own shifts if not ``smooth``); patches left out take
+        the nearest measured patch's value, points beyond the outer patch centres the outer
+        ones'. All NaN when no patch was measured.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> c = np.array([[7.5, 7.5], [7.5, 15.5], [15.5, 7.5], [15.5, 15.5]])
+        >>> ps = PatchShifts(c, np.array([[0., 0.], [0., 2.], [0., 0.], [0., 2.]]),
+        ...                  np.ones(4), np.full(4, "used"), 16, (2, 2))
+        >>> ps.field_at(np.array([[9.0, 11.5]]), smooth=False)
+        array([[0., 1.]])
+        """
+        from scipy import ndimage
+
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        nr, nc = self.grid_shape
+        raw = np.where(self.used[:, None], self.shifts, np.nan)
+        f = (self.smoothed() if smooth else raw).reshape(nr, nc, 2)
+        ok = np.isfinite(f).all(axis=-1)
+        if nr * nc == 0 or not ok.any():
+            return np.full((len(pts), 2), np.nan)
+        idx = ndimage.distance_transform_edt(~ok, return_distances=False, return_indices=True)
+        f = f[idx[0], idx[1]]
+        grid = self.centers.reshape(nr, nc, 2)
+        r0, c0 = grid[0, 0]
+        dr = grid[1, 0, 0] - r0 if nr > 1 else 1.0
+        dc = grid[0, 1, 1] - c0 if nc > 1 else 1.0
+        gi = np.clip((pts[:, 0] - r0) / dr, 0, nr - 1)
+        gj = np.clip((pts[:, 1] - c0) / dc, 0, nc - 1)
+        return np.stack([ndimage.map_coordinates(f[..., k], [gi, gj], order=1, mode="nearest")
+                         for k in range(2)], axis=1)
+
     def counts(self) -> dict[str, int]:
         """Number of patches per status, and ``patches`` in all."""
         out = {s: int(np.count_nonzero(self.status == s))
@@ -125,9 +162,14 @@ class DriftStats:
     Attributes
     ----------
     median, p95, max : float or None
-        Of the shift lengths of the used patches, after the 3 x 3 median over neighbouring
-        patches (:meth:`PatchShifts.smoothed`; a patch with fewer than two used neighbours is
-        left out) unless ``smoothed`` is False (None when no patch could be used).
+        Of the drift's length. With ``over == "pixels"`` (what :func:`image_drift` gives):
+        over the measured pixels of the map (those inside a used patch), the field of the 3 x 3
+        median over neighbouring patches read at each pixel (:meth:`PatchShifts.field_at`),
+        and ``max`` is the robust max, the 99th percentile (a handful of patches that matched
+        the wrong place move it little). With ``over == "patches"``: of the used patches,
+        after the 3 x 3 median (:meth:`PatchShifts.smoothed`; a patch with fewer than two used
+        neighbours is left out) unless ``smoothed`` is False, and ``max`` is their largest.
+        None when no patch could be used.
     raw_median, raw_max : float or None
         The same of the patches' own shifts. Each patch's measurement error adds to its
         length, so these read higher than the drift where it is small.
@@ -140,6 +182,18 @@ class DriftStats:
     smoothed : bool
     measured_share : float or None
         Share (0-1) of the map's pixels inside a used patch (:func:`measured_share`).
+    reliable : bool or None
+        False when the drift does not stand for the map: less than ``min_share`` of it was
+        measured (:func:`drift_verdict`; e.g. a map that lies off the tissue, whose pattern
+        matches nowhere), or nothing was. None when the share is not known.
+    unreliable_reason : str or None
+        Why not reliable, in words.
+    over : str
+        ``"pixels"`` or ``"patches"``: what the median, p95 and max are taken over.
+    patch_max : float or None
+        The largest length of the used patches after the 3 x 3 median (the old ``max``).
+    refined_patch : int or None
+        Patch side (px) of the refinement level (:func:`refine_shifts`), None without one.
     """
 
     median: float | None
@@ -156,10 +210,17 @@ class DriftStats:
     patch: int
     smoothed: bool = True
     measured_share: float | None = None
+    reliable: bool | None = None
+    unreliable_reason: str | None = None
+    over: str = "patches"
+    patch_max: float | None = None
+    refined_patch: int | None = None
 
     def as_dict(self) -> dict:
         return {"median_px": self.median, "p95_px": self.p95, "max_px": self.max,
-                "measured_share": self.measured_share,
+                "measured_share": self.measured_share, "reliable": self.reliable,
+                "unreliable_reason": self.unreliable_reason, "over": self.over,
+                "patch_max_px": self.patch_max, "refined_patch_px": self.refined_patch,
                 "raw_median_px": self.raw_median, "raw_max_px": self.raw_max,
                 "mean_shift_px": None if self.mean_shift is None else list(self.mean_shift),
                 "patches": self.patches, "used": self.used, "incomplete": self.incomplete,
@@ -296,18 +357,25 @@ def _cross(fa: np.ndarray, fb: np.ndarray, weight: np.ndarray, normalization: st
     return cross, 1.0 / np.sqrt(np.maximum(ea * eb, 1e-300))
 
 
-def _coarse_peak(spec: np.ndarray, p: int) -> tuple[np.ndarray, np.ndarray]:
-    """Integer correlation peak (k, 2) (signed) of half spectra (k, p, q) and its value."""
+def _coarse_peak(spec: np.ndarray, p: int, reach: float | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Integer correlation peak (k, 2) (signed) of half spectra (k, p, q) and its value;
+    with ``reach``, only peaks within that many px (either axis) of zero are considered."""
     k = len(spec)
     corr = scipy_fft.irfft2(spec, s=(p, p)).reshape(k, -1) * (p * p)
+    if reach is not None:
+        f = np.abs(np.fft.fftfreq(p, 1.0 / p))
+        far = ((f[:, None] > reach) | (f[None, :] > reach)).ravel()
+        corr[:, far] = -np.inf
     best = corr.argmax(axis=1)
     loc = np.column_stack(np.unravel_index(best, (p, p))).astype(np.float64)
     return np.where(loc > p // 2, loc - p, loc), corr[np.arange(k), best]
 
 
-def _fine_peak(spec: np.ndarray, p: int, upsample: int) -> tuple[np.ndarray, np.ndarray]:
+def _fine_peak(spec: np.ndarray, p: int, upsample: int, reach: float | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Correlation peak (k, 2) px to ``1 / upsample`` px, and its value."""
-    loc, val = _coarse_peak(spec, p)
+    loc, val = _coarse_peak(spec, p, reach)
     if upsample > 1:  # refine on an upsampled grid of 1.5 px around the coarse peak
         region = int(np.ceil(1.5 * upsample))
         centre = region // 2
@@ -325,7 +393,8 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
                  min_peak: float | None = None, min_finite: float = 0.9,
                  normalization: str | None = None, recentre: bool = True,
                  prior: np.ndarray | Sequence[float] | None = None,
-                 periodic: tuple[bool, bool] = (False, False)) -> PatchShifts:
+                 periodic: tuple[bool, bool] = (False, False),
+                 reach: float | None = None) -> PatchShifts:
     """Local shifts of ``moving`` against ``reference`` by correlation on patches.
 
     Parameters
@@ -369,6 +438,11 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
     periodic : (bool, bool)
         Whether the rows / cols of the map wrap around (a cylindrical map's azimuth): moving
         patches are then cut across the seam instead of being left out.
+    reach : float, optional
+        Largest correction (px, along either axis) of each cut: the correlation peak is
+        looked for only that near the prior (at each of the two measurements), so that a
+        refinement of a known field cannot jump to a far, wrong match (default: anywhere in
+        the patch).
 
     Returns
     -------
@@ -449,7 +523,7 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
         # a first, whole-pixel estimate; then each moving patch is cut where it puts it, so
         # that the window does not pull the measured shift towards zero
         spec, _ = _cross(fa, fb, weight, normalization)
-        want = whole - _coarse_peak(spec, patch)[0].astype(np.int64)
+        want = whole - _coarse_peak(spec, patch, reach)[0].astype(np.int64)
         # cuts kept inside the image; a patch whose content has moved out of it by more
         # than a pixel, or out of the map, or whose cut has no texture, is left out
         at, got = place(todo, want)
@@ -471,7 +545,7 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
         if len(todo) == 0:
             return PatchShifts(centers, shifts, peak, status, patch, grid_shape)
     spec, score = _cross(fa, fb, weight, normalization)
-    loc, val = _fine_peak(spec, patch, upsample)
+    loc, val = _fine_peak(spec, patch, upsample, reach)
     disp = whole - loc  # the correlation of fa * conj(fb) peaks at minus the displacement
     pk = val * score
     ok = pk >= min_peak
@@ -713,14 +787,13 @@ def coarse_to_fine_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: i
     return best
 
 
-def measured_share(shifts: PatchShifts, image: np.ndarray) -> float:
-    """Share (0-1) of the map (the finite pixels of ``image``, one layer) that lies in a used
-    patch: how much of the map the drift speaks for."""
-    arr = _as_cyx(image, "image")
-    fin = np.isfinite(arr).all(axis=0)
-    h, w = fin.shape
+def _covered(shifts: PatchShifts, shape: tuple[int, int], which: np.ndarray | None = None
+             ) -> np.ndarray:
+    """(h, w) bool: the pixels inside a used patch (or inside the patches ``which``)."""
+    h, w = shape
     p = shifts.patch
-    o = np.round(shifts.centers[shifts.used] - (p - 1) / 2.0).astype(np.int64)
+    sel = shifts.used if which is None else which
+    o = np.round(shifts.centers[sel] - (p - 1) / 2.0).astype(np.int64)
     r0, c0 = np.clip(o[:, 0], 0, h), np.clip(o[:, 1], 0, w)
     r1, c1 = np.clip(o[:, 0] + p, 0, h), np.clip(o[:, 1] + p, 0, w)
     # each patch adds +1 inside its square: corners of a 2-D difference array, then sums
@@ -729,55 +802,243 @@ def measured_share(shifts: PatchShifts, image: np.ndarray) -> float:
     np.add.at(d, (r0, c1), -1)
     np.add.at(d, (r1, c0), -1)
     np.add.at(d, (r1, c1), 1)
-    covered = np.cumsum(np.cumsum(d, axis=0), axis=1)[:h, :w] > 0
+    return np.cumsum(np.cumsum(d, axis=0), axis=1)[:h, :w] > 0
+
+
+def measured_share(shifts: PatchShifts, image: np.ndarray) -> float:
+    """Share (0-1) of the map (the finite pixels of ``image``, one layer) that lies in a used
+    patch: how much of the map the drift speaks for."""
+    arr = _as_cyx(image, "image")
+    fin = np.isfinite(arr).all(axis=0)
+    covered = _covered(shifts, fin.shape)
     total = int(fin.sum())
     return float((covered & fin).sum() / total) if total else 0.0
 
 
+MIN_SHARE = 0.7  # of the map, measured by image_drift's refinement level
+MIN_SHARE_COARSE = 0.5  # the same, for patches of the coarse-to-fine level alone
+
+
+def drift_verdict(share: float | None, used: int, min_share: float = MIN_SHARE
+                  ) -> tuple[bool | None, str | None]:
+    """Whether a drift measured on ``share`` (0-1) of the map stands for the map.
+
+    A map that follows the tissue shows the keyframe's pattern nearly everywhere, shifted:
+    its patches match. Where most of the map matches nowhere (a map that lies off the tissue,
+    a frame whose image changed), the patches that do match are a few places, or chance
+    matches, and their shifts are not the map's drift. Measured on the truth movies
+    (benchmarks/bench_truth.py, :func:`image_drift`'s default refinement): every map on the
+    tissue (shrinkwrap with and without pattern alignment, a rigid roll under the fixed map,
+    drifts of 0-40 px) measured at least 86 % of the map; the fixed map on a turn and on a bend
+    (the keyframe's surface up to 7-19 voxels off the tissue) 35-65 % from the frame where its
+    median read 14-80 % off the truth (82 % at a bend's frame 2, 30 % off). With the patches of
+    :func:`coarse_to_fine_shifts` alone (32 px, 90 % finite) the same cases measured at least
+    57 % and at most 48 % (:data:`MIN_SHARE_COARSE`).
+
+    Parameters
+    ----------
+    share : float or None
+        :func:`measured_share` (None: not known, no verdict).
+    used : int
+        Patches used.
+    min_share : float
+        Smallest share that stands for the map.
+
+    Returns
+    -------
+    reliable : bool or None
+    reason : str or None
+        Why not reliable.
+
+    Examples
+    --------
+    >>> drift_verdict(0.2, 12)
+    (False, 'only 20% of the map matched the other image (< 70%): not a drift of the map')
+    >>> drift_verdict(0.9, 200)
+    (True, None)
+    """
+    if share is None:
+        return None, None
+    if used == 0:
+        return False, "no patch of the map matched the other image: drift not measured"
+    if share < min_share:
+        return False, (f"only {share:.0%} of the map matched the other image "
+                       f"(< {min_share:.0%}): not a drift of the map")
+    return True, None
+
+
 def summarize_shifts(shifts: PatchShifts, *, smooth: bool = True,
-                     share: float | None = None) -> DriftStats:
-    """:class:`DriftStats` of a :class:`PatchShifts`: median, p95 and max of the shift
-    lengths of the used patches, of the 3 x 3 median field (:meth:`PatchShifts.smoothed`)
-    when ``smooth`` (default), else of the patches' own shifts."""
+                     share: float | None = None, image: np.ndarray | None = None,
+                     min_share: float = MIN_SHARE) -> DriftStats:
+    """:class:`DriftStats` of a :class:`PatchShifts`.
+
+    Without ``image``: median, p95 and max of the shift lengths of the used patches, of the
+    3 x 3 median field (:meth:`PatchShifts.smoothed`) when ``smooth`` (default), else of the
+    patches' own shifts. With ``image`` (the reference, (rows, cols) or (channels, rows, cols),
+    NaN outside the map): median, p95 and 99th percentile (``max``, a robust max) of the
+    field read at every measured pixel of the map (inside a used patch;
+    :meth:`PatchShifts.field_at`), so that each part of the map counts by its area, whatever
+    the patch grid; ``share`` then defaults to :func:`measured_share` and the verdict
+    (:func:`drift_verdict`) is given.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from scipy import ndimage
+    >>> rng = np.random.default_rng(0)
+    >>> a = ndimage.gaussian_filter(rng.standard_normal((96, 96)), 2.0, mode="wrap")
+    >>> ps = patch_shifts(a, np.roll(a, 3, axis=1), periodic=(False, True))
+    >>> st = summarize_shifts(ps, image=a)
+    >>> round(st.median, 1), st.reliable
+    (3.0, True)
+    """
     cnt = shifts.counts()
     used = shifts.used
     raw = np.linalg.norm(shifts.shifts[used], axis=1)
-    field = shifts.smoothed()[used] if smooth else shifts.shifts[used]
-    lengths = np.linalg.norm(field, axis=1)
+    sm = shifts.smoothed() if smooth else shifts.shifts
+    lengths = np.linalg.norm(sm[used], axis=1)
     lengths = lengths[np.isfinite(lengths)]  # isolated patches have no smoothed value
+    over = "patches"
     if lengths.size:
         med, p95, mx = (float(np.median(lengths)), float(np.percentile(lengths, 95)),
                         float(lengths.max()))
+        patch_max = mx
         raw_med, raw_max = float(np.median(raw)), float(raw.max())
         ms = shifts.shifts[used].mean(axis=0)
         mean = (float(ms[0]), float(ms[1]))
     else:
-        med = p95 = mx = raw_med = raw_max = None
+        med = p95 = mx = raw_med = raw_max = patch_max = None
         mean = None
+    if image is not None:
+        arr = _as_cyx(image, "image")
+        fin = np.isfinite(arr).all(axis=0)
+        if share is None:
+            share = measured_share(shifts, arr)
+        if lengths.size:
+            has = used & np.isfinite(sm).all(axis=1)
+            px = np.argwhere(_covered(shifts, fin.shape, has) & fin).astype(np.float64)
+            if len(px):
+                over = "pixels"
+                lp = np.linalg.norm(shifts.field_at(px, smooth=smooth), axis=1)
+                med, p95, mx = (float(x) for x in np.percentile(lp, [50, 95, 99]))
+    reliable, why = drift_verdict(share, cnt["used"] if lengths.size else 0, min_share)
     return DriftStats(median=med, p95=p95, max=mx, raw_median=raw_med, raw_max=raw_max,
                       mean_shift=mean, patches=cnt["patches"], used=cnt["used"],
                       incomplete=cnt["incomplete"], textureless=cnt["textureless"],
                       unmatched=cnt["unmatched"], patch=shifts.patch, smoothed=bool(smooth),
-                      measured_share=share)
+                      measured_share=share, reliable=reliable, unreliable_reason=why,
+                      over=over, patch_max=patch_max)
+
+
+def refine_shifts(reference: np.ndarray, moving: np.ndarray, coarse: PatchShifts, *,
+                  patch: int | None = None, step: int | None = None,
+                  reach: float | None = None, min_finite: float = 0.5,
+                  periodic: tuple[bool, bool] = (False, False), **kwargs) -> PatchShifts:
+    """Local shifts on a finer grid of smaller patches, each starting from a known field.
+
+    Every patch is cut at the displacement that ``coarse`` (e.g.
+    :func:`coarse_to_fine_shifts`) gives at its centre (:meth:`PatchShifts.field_at`) and
+    corrected by at most ``reach`` px: a drift that varies within one coarse patch (the
+    shear of a bend, a slide that differs across a cut of the map) is followed at the finer
+    resolution, while the small patch cannot jump to a far, wrong match. Patches need only
+    ``min_finite`` of finite pixels, so that the map's edges and cuts are measured too.
+
+    Parameters
+    ----------
+    reference, moving : (rows, cols) or (channels, rows, cols) array
+        NaN outside the map.
+    coarse : PatchShifts
+        The known field (from the same images).
+    patch : int, optional
+        Patch side (default three quarters of ``coarse.patch``, even, >= 8).
+    step : int, optional
+        Default a quarter of ``coarse.patch``.
+    reach : float, optional
+        Largest correction (px, along either axis; default a quarter of ``patch``).
+    min_finite : float
+        Share of finite pixels a patch needs (default 0.5).
+    periodic : (bool, bool)
+    **kwargs
+        Passed to :func:`patch_shifts`.
+
+    Returns
+    -------
+    PatchShifts
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from scipy import ndimage
+    >>> rng = np.random.default_rng(0)
+    >>> a = ndimage.gaussian_filter(rng.standard_normal((128, 128)), 2.0, mode="wrap")
+    >>> b = np.roll(a, 20, axis=1)
+    >>> fine = refine_shifts(a, b, coarse_to_fine_shifts(a, b, periodic=(False, True)),
+    ...                      periodic=(False, True))
+    >>> fine.patch, np.round(np.median(fine.shifts[fine.used], axis=0), 1)
+    (24, array([ 0., 20.]))
+    """
+    ref = _as_cyx(reference, "reference")
+    p = max(8, int(coarse.patch) * 3 // 8 * 2) if patch is None else int(patch)
+    st = max(1, int(coarse.patch) // 4) if step is None else int(step)
+    reach = max(2.0, p / 4.0) if reach is None else float(reach)
+    _c, h, w = ref.shape
+    rr, cc = np.meshgrid(_patch_starts(h, p, st), _patch_starts(w, p, st), indexing="ij")
+    centers = np.column_stack([rr.ravel(), cc.ravel()]) + (p - 1) / 2.0
+    prior = coarse.field_at(centers) if len(centers) else np.zeros((0, 2))
+    return patch_shifts(reference, moving, patch=p, step=st, prior=prior, periodic=periodic,
+                        reach=reach, min_finite=min_finite, **kwargs)
 
 
 def image_drift(reference: np.ndarray, moving: np.ndarray, *, smooth: bool = True,
-                coarse: bool = True, **kwargs) -> DriftStats:
-    """Drift of ``moving`` against ``reference`` (px): :func:`coarse_to_fine_shifts` (or,
-    with ``coarse=False``, :func:`patch_shifts` alone, which sees shifts up to about a
-    quarter of the patch) summarised by :func:`summarize_shifts`, with the share of the map
-    measured (:func:`measured_share`).
+                coarse: bool = True, refine: bool = True, min_share: float | None = None,
+                **kwargs) -> DriftStats:
+    """Drift of ``moving`` against ``reference`` (px).
+
+    1. :func:`coarse_to_fine_shifts` (shifts up to half the map, on patches of ``patch``
+       px); with ``coarse=False``, :func:`patch_shifts` alone, which sees shifts up to about
+       a quarter of the patch.
+    2. With ``refine`` (default), :func:`refine_shifts`: patches of three quarters the size
+       on a grid of a quarter-patch step, each corrected from that field by at most a
+       quarter of its side, with the map's edges measured (half the patch finite suffices).
+       On the truth movies (bench_truth), the robust max read 20-50 % low without it where
+       the drift varies within one patch (the caps and the seam of a cylindrical map).
+    3. :func:`summarize_shifts` over the measured pixels of the map (median, p95, and the
+       99th percentile as the robust max), with the share of the map measured and the
+       verdict (:func:`drift_verdict`: ``reliable`` False below ``min_share``, default
+       :data:`MIN_SHARE` with the refinement, :data:`MIN_SHARE_COARSE` without).
 
     Other keyword arguments go to :func:`coarse_to_fine_shifts` / :func:`patch_shifts`
     (``periodic`` may be 'auto' in both).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from scipy import ndimage
+    >>> rng = np.random.default_rng(0)
+    >>> a = ndimage.gaussian_filter(rng.standard_normal((128, 128)), 2.0, mode="wrap")
+    >>> d = image_drift(a, np.roll(a, 30, axis=1), periodic=(False, True))
+    >>> round(d.median, 1), round(d.max, 1), d.reliable
+    (30.0, 30.0, True)
     """
+    periodic = kwargs.pop("periodic", "auto")
+    if isinstance(periodic, str):
+        if periodic != "auto":
+            raise ValueError(f"periodic must be 'auto' or (bool, bool), got {periodic!r}")
+        periodic = seam_periodic(reference)
     if coarse:
-        ps = coarse_to_fine_shifts(reference, moving, **kwargs)
+        ps = coarse_to_fine_shifts(reference, moving, periodic=periodic, **kwargs)
     else:
-        if isinstance(kwargs.get("periodic"), str):
-            kwargs["periodic"] = seam_periodic(reference)
-        ps = patch_shifts(reference, moving, **kwargs)
-    return summarize_shifts(ps, smooth=smooth, share=measured_share(ps, reference))
+        ps = patch_shifts(reference, moving, periodic=periodic, **kwargs)
+    fine_patch = None
+    if refine:
+        fine_kw = {k: v for k, v in kwargs.items() if k not in ("patch", "step", "levels")}
+        fine = refine_shifts(reference, moving, ps, periodic=periodic, **fine_kw)
+        if fine.used.any():  # else the coarse level's counts say why nothing was measured
+            ps, fine_patch = fine, fine.patch
+    if min_share is None:
+        min_share = MIN_SHARE if fine_patch is not None else MIN_SHARE_COARSE
+    st = summarize_shifts(ps, smooth=smooth, image=reference, min_share=min_share)
+    return dataclasses.replace(st, refined_patch=fine_patch)
 
 
 def movie_drift(times: Sequence[int], keyframes: Mapping[int, int],
