@@ -237,11 +237,13 @@ def test_report_records_plots_and_flags_drift(tmp_path):
         d = fr[t]["drift"]
         assert d["keyframe"]["median_px"] == pytest.approx(cols[t], abs=0.06)
         assert d["previous"]["median_px"] == pytest.approx(cols[t] - cols[t - 1], abs=0.06)
-        # 7 x 7 patches of 32 px, step 16; at 2.1 px the right column's content leaves the
-        # image, but the texture is periodic (a seam), so it is measured across the seam
-        assert d["keyframe"]["patches"] == 49
-        assert d["keyframe"]["used"] == 49
+        # refined on 14 x 14 patches of 24 px, step 8 (from 7 x 7 of 32 px, step 16); at
+        # 2.1 px the right column's content leaves the image, but the texture is periodic (a
+        # seam), so it is measured across the seam
+        assert d["keyframe"]["patches"] == 196 and d["keyframe"]["refined_patch_px"] == 24
+        assert d["keyframe"]["used"] == 196
         assert d["keyframe"]["measured_share"] == pytest.approx(1.0)
+        assert d["keyframe"]["reliable"] is True and d["reliable"] is True
     # frame 3: 2.1 px from the keyframe and 1.5 px from frame 2, over the 1 px median limit
     assert [f["t"] for f in flagged_frames(run.frames)] == [3]
     assert doc["summary"]["drift"] == {"thresholds_px": {"median": 1.0, "max": 3.0},

@@ -423,9 +423,13 @@ def frame_drift(out, frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
     frames : list of dict
         The report's frame entries (``t``, ``keyframe``), in movie order; changed in place.
     median_px, max_px : float
-        Flag thresholds (px): ``drift["flagged"]`` is True when the median or the max of the
-        patch shifts against the previous frame or the keyframe is over them, and
-        ``drift["reasons"]`` says which.
+        Flag thresholds (px): ``drift["flagged"]`` is True when the median or the (robust)
+        max of the drift against the previous frame or the keyframe is over them, and
+        ``drift["reasons"]`` says which. A drift that does not stand for the map (its
+        ``reliable`` False: too little of the map matched,
+        :func:`tissuecarto.image.drift.drift_verdict`) is not compared with them: it flags
+        the frame with its reason, also listed in ``drift["unreliable"]``, and
+        ``drift["reliable"]`` is False.
     layer : int or list of int, optional
         The layer (default the middle one) or layers (taken together as channels) compared;
         :func:`write_report` measures on all but the surface layer (:func:`_drift_layers`). The
@@ -478,9 +482,14 @@ def frame_drift(out, frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
         return frames
     for f in frames:
         d = res[int(f["t"])]
-        reasons = []
+        reasons, unreliable = [], []
         for kind in ("previous", "keyframe"):
             s = d[kind]
+            if s is not None and s.get("reliable") is False:
+                # not a drift of the map: said so, never compared with the thresholds
+                unreliable.append(f"drift vs {kind} (t={d[kind + '_t']}) unreliable: "
+                                  f"{s.get('unreliable_reason')}")
+                continue
             if s is None or s["median_px"] is None:
                 continue
             if s["median_px"] > median_px:
@@ -489,13 +498,21 @@ def frame_drift(out, frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
             if s["max_px"] > max_px:
                 reasons.append(f"max {s['max_px']:.2f} px vs {kind} "
                                f"(t={d[kind + '_t']}) > {max_px:g}")
-        f["drift"] = dict(d, flagged=bool(reasons), reasons=reasons, layers=used_layers)
+        f["drift"] = dict(d, flagged=bool(reasons or unreliable), reasons=reasons + unreliable,
+                          layers=used_layers, reliable=not unreliable, unreliable=unreliable)
     return frames
 
 
 class DriftWarning(UserWarning):
     """The report could not measure the drift of the projections (files missing or
     unreadable)."""
+
+
+def _drift_reliable(entry: dict, kind: str) -> bool:
+    """Whether a frame entry's drift against ``kind`` (previous / keyframe) may be shown as a
+    drift figure: not marked ``reliable: false`` (older reports, without the field, are)."""
+    s = (entry.get("drift") or {}).get(kind)
+    return not (isinstance(s, dict) and s.get("reliable") is False)
 
 
 def flagged_frames(frames: list[dict]) -> list[dict]:
@@ -513,17 +530,23 @@ def drift_summary(frames: list[dict]) -> list[str]:
         return [f"drift: not measured ({errs[0]})"] if errs else []
 
     def worst(kind: str, stat: str) -> float | None:
-        v = [(f["drift"].get(kind) or {}).get(stat) for f in measured]
+        v = [(f["drift"].get(kind) or {}).get(stat) for f in measured
+             if _drift_reliable(f, kind)]
         v = [x for x in v if x is not None]
         return max(v) if v else None
 
     def f2(x) -> str:
         return "–" if x is None else f"{x:.2f}"
 
-    lines = [(f"drift (px, median / max of patch shifts, worst frame): vs previous "
+    lines = [(f"drift (px, median / robust max, worst reliable frame): vs previous "
              f"{f2(worst('previous', 'median_px'))} / {f2(worst('previous', 'max_px'))}, vs "
              f"keyframe {f2(worst('keyframe', 'median_px'))} / "
              f"{f2(worst('keyframe', 'max_px'))}")]
+    doubt = [f for f in measured if f["drift"].get("unreliable")]
+    if doubt:
+        lines.append(f"drift: WARNING: {len(doubt)} frame(s) with an unreliable drift (too "
+                     f"little of the map matched; not a drift figure): "
+                     + ", ".join(str(f["t"]) for f in doubt))
     bad = flagged_frames(measured)
     if bad:
         lines.append(f"drift: {len(bad)} frame(s) flagged: "
@@ -536,18 +559,28 @@ def drift_summary(frames: list[dict]) -> list[str]:
 
 def plot_drift(frames: list[dict], *, median_px: float = DRIFT_MEDIAN_PX,
                max_px: float = DRIFT_MAX_PX) -> bytes:
-    """PNG of each frame's drift (px): median, p95 and max of its patch shifts against the
-    previous frame (left) and against its keyframe (right), with the flag thresholds;
-    flagged frames are marked."""
+    """PNG of each frame's drift (px): median, p95 and robust max against the previous frame
+    (left) and against its keyframe (right), with the flag thresholds; flagged frames are
+    marked, and an unreliable drift (``reliable`` False) is drawn off the lines, as grey
+    crosses on a hatched band, labelled so."""
     from matplotlib.ticker import MaxNLocator
 
     t = np.array([f["t"] for f in frames])
     fig = _figure(10, 3.4)
     axs = fig.subplots(1, 2, sharey=True)
     for ax, kind in zip(axs, ("previous", "keyframe")):
+        ok = np.array([_drift_reliable(f, kind) for f in frames], dtype=bool)
         for stat, color in (("median_px", "C0"), ("p95_px", "C1"), ("max_px", "C3")):
-            v = [_get(f, "drift", kind, stat) for f in frames]
-            ax.plot(t, v, marker=".", color=color, label=stat.replace("_px", ""))
+            v = np.array([_get(f, "drift", kind, stat) for f in frames], dtype=np.float64)
+            ax.plot(t, np.where(ok, v, np.nan), marker=".", color=color,
+                    label=stat.replace("_px", "").replace("max", "robust max"))
+            if not ok.all():  # not a drift of the map: grey crosses, off the lines
+                ax.plot(t[~ok], v[~ok], ls="none", marker="x", color="0.55",
+                        label="unreliable (too little of the map matched)"
+                        if stat == "median_px" else None)
+        for i, ft in enumerate(t[~ok]):
+            ax.axvspan(ft - 0.4, ft + 0.4, color="0.5", alpha=0.15, lw=0,
+                       hatch="//", label=None)
         ax.axhline(median_px, color="C0", ls=":", lw=1, label=f"median limit {median_px:g}")
         ax.axhline(max_px, color="C3", ls=":", lw=1, label=f"max limit {max_px:g}")
         flag = [f["t"] for f in flagged_frames(frames)]
@@ -591,14 +624,19 @@ def _drift_html(frames: list[dict], median_px: float, max_px: float) -> str:
         cells = [f["t"], d.get("keyframe_t")]
         for kind in ("previous", "keyframe"):
             s = d.get(kind) or {}
-            cells += [_fmt(s.get("median_px")), _fmt(s.get("p95_px")), _fmt(s.get("max_px")),
-                      f"{s['used']}/{s['patches']}" if s else "–"]
+            mark = "" if _drift_reliable(f, kind) else " (unreliable)"
+            share = s.get("measured_share")
+            cells += [_fmt(s.get("median_px")) + mark, _fmt(s.get("p95_px")) + mark,
+                      _fmt(s.get("max_px")) + mark,
+                      (f"{s['used']}/{s['patches']}"
+                       + ("" if share is None else f" ({share:.0%} of the map)")) if s else "–"]
         cells.append("; ".join(d.get("reasons") or []) or "")
         cls = " class='flagged'" if d.get("flagged") else ""
         rows.append(f"<tr{cls}>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in cells)
                     + "</tr>")
-    head = ("t", "keyframe", "prev median px", "prev p95", "prev max", "prev patches used",
-            "key median px", "key p95", "key max", "key patches used", "flagged")
+    head = ("t", "keyframe", "prev median px", "prev p95", "prev robust max",
+            "prev patches used", "key median px", "key p95", "key robust max",
+            "key patches used", "flagged")
     bad = [str(f["t"]) for f in flagged_frames(frames)]
     lay = next((f["drift"].get("layers") for f in frames
                 if isinstance(f.get("drift"), dict) and f["drift"].get("layers")), None)
@@ -608,10 +646,19 @@ def _drift_html(frames: list[dict], median_px: float, max_px: float) -> str:
     note = (f"<p><b>{len(bad)} frame(s) over the thresholds</b> (median &gt; {median_px:g} px "
             f"or max &gt; {max_px:g} px): t = {', '.join(bad)}.</p>" if bad else
             f"<p>No frame over the thresholds (median {median_px:g} px, max {max_px:g} px).</p>")
+    doubt = [str(f["t"]) for f in frames if (f.get("drift") or {}).get("unreliable")]
+    if doubt:
+        note += (f"<p class='unreliable'><span class='bad'>Warning: the drift of frame(s) "
+                 f"{', '.join(doubt)} is unreliable</span>: too little of the map matched the "
+                 f"other image (the map may lie off the tissue), so the figures marked "
+                 f"(unreliable) are not a drift of the map and are not compared with the "
+                 f"thresholds.</p>")
     return (f"<h2>Drift</h2><p>Shifts of the projection's pattern (px), measured by correlation "
             f"on a grid of patches, against the previous frame and against the keyframe; a map "
             f"that follows the tissue keeps them near 0. Patches outside the map or without "
-            f"texture are left out (used/all).{layers}</p>{note}<table><tr>"
+            f"texture are left out (used/all, and the share of the map they cover). The "
+            f"median, p95 and robust max (99th percentile) are over the measured pixels of the "
+            f"map.{layers}</p>{note}<table><tr>"
             + "".join(f"<th>{h}</th>" for h in head) + "</tr>" + "".join(rows) + "</table>")
 
 
@@ -757,8 +804,10 @@ def _page(version: str, out: Path, frames: list[dict], summary: dict, plots: dic
             (f["t"], "num"), (f.get("regime"), ""), (f.get("source"), "num"),
             (v["verdict"] + ("" if not v["reasons"] else ": " + "; ".join(v["reasons"])),
              "verdict"),
-            (f"{_fmt(dk.get('median_px'))} / {_fmt(dk.get('max_px'))}", "num"),
-            (f"{_fmt(dp.get('median_px'))} / {_fmt(dp.get('max_px'))}", "num"),
+            (f"{_fmt(dk.get('median_px'))} / {_fmt(dk.get('max_px'))}"
+             + ("" if _drift_reliable(f, "keyframe") else " (unreliable)"), "num"),
+            (f"{_fmt(dp.get('median_px'))} / {_fmt(dp.get('max_px'))}"
+             + ("" if _drift_reliable(f, "previous") else " (unreliable)"), "num"),
             (_fmt(v.get("distance_p95_um")), "num"), (_fmt(v.get("distance_p95_voxels")), "num"),
             (f.get("flipped_uv"), "num"), (skipped or "–", ""), (", ".join(warns) or "–", ""),
             (_fmt(_get(f, "distortion", "median")), "num"),
@@ -766,8 +815,8 @@ def _page(version: str, out: Path, frames: list[dict], summary: dict, plots: dic
                                                         "num")]
         frame_rows.append(f"<tr class='{v['verdict']}'>" + "".join(
             f"<td class='{c}'>{_e(x)}</td>" for x, c in cells) + "</tr>")
-    head = ("t", "regime", "from frame", "verdict", "drift vs keyframe px (median / max)",
-            "drift vs previous px (median / max)", "p95 distance µm", "p95 distance voxels",
+    head = ("t", "regime", "from frame", "verdict", "drift vs keyframe px (median / robust max)",
+            "drift vs previous px (median / robust max)", "p95 distance µm", "p95 distance voxels",
             "flipped UV triangles", "skipped steps", "warnings",
             "area distortion (median |log2|)", "wrap s", "project s")
     frames_html = ("<h2>Frames</h2><p>Thresholds of the verdicts:</p><ul>"

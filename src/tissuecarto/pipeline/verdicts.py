@@ -79,11 +79,15 @@ def distance_p95(entry: dict) -> float | None:
 
 def drift_worst(entry: dict, stat: str) -> tuple[float | None, str | None]:
     """The larger of a frame's drift ``stat`` (``median_px``, ``max_px``) against the previous
-    frame and the keyframe, and against which."""
+    frame and the keyframe, and against which; a drift marked ``reliable: false`` (too little
+    of the map matched) is not a drift figure and is left out."""
     d = entry.get("drift") or {}
     best, which = None, None
     for kind in ("previous", "keyframe"):
-        v = _num((d.get(kind) or {}).get(stat))
+        s = d.get(kind) or {}
+        if s.get("reliable") is False:
+            continue
+        v = _num(s.get(stat))
         if v is not None and (best is None or v > best):
             best, which = v, kind
     return best, which
@@ -129,6 +133,14 @@ def frame_verdict(entry: dict, th: Thresholds, voxel_um: float | None = None) ->
     if isinstance(d, dict) and "error" in d:
         check.append("drift not measured")
     elif isinstance(d, dict):
+        for kind in ("previous", "keyframe"):
+            s = d.get(kind) or {}
+            if s.get("reliable") is False:
+                what = "the previous frame" if kind == "previous" else "the keyframe"
+                share = _num(s.get("measured_share"))
+                check.append(f"drift vs {what} unreliable"
+                             + (f" ({share:.0%} of the map matched)" if share is not None
+                                else "") + ": not a drift figure")
         for stat, lim, name in (("median_px", th.drift_median_px, "median"),
                                 ("max_px", th.drift_max_px, "max")):
             v, kind = drift_worst(entry, stat)
