@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import fft as scipy_fft  # batched small FFTs: several times numpy's speed
 
-__all__ = ["MIN_SHARE", "MIN_SHARE_COARSE", "DriftStats", "PatchShifts", "coarse_to_fine_shifts", "drift_verdict",
+__all__ = ["MIN_SHARE", "DriftStats", "PatchShifts", "coarse_to_fine_shifts", "drift_verdict",
            "global_shift", "image_drift", "measured_share", "movie_drift", "noise_sigma",
            "patch_shifts", "refine_shifts", "seam_periodic", "summarize_shifts"]
 
@@ -184,8 +184,9 @@ class DriftStats:
         Share (0-1) of the map's pixels inside a used patch (:func:`measured_share`).
     reliable : bool or None
         False when the drift does not stand for the map: less than ``min_share`` of it was
-        measured (:func:`drift_verdict`; e.g. a map that lies off the tissue, whose pattern
-        matches nowhere), or nothing was. None when the share is not known.
+        matched (``matched_share``, else ``measured_share``; :func:`drift_verdict`; e.g. a map
+        that lies off the tissue, whose pattern matches nowhere), or nothing was. None when
+        the share is not known.
     unreliable_reason : str or None
         Why not reliable, in words.
     over : str
@@ -194,6 +195,9 @@ class DriftStats:
         The largest length of the used patches after the 3 x 3 median (the old ``max``).
     refined_patch : int or None
         Patch side (px) of the refinement level (:func:`refine_shifts`), None without one.
+    matched_share : float or None
+        Share (0-1) of the map inside a used patch of the coarse-to-fine level (before the
+        refinement; what ``measured_share`` was without it): what the verdict rests on.
     """
 
     median: float | None
@@ -215,12 +219,14 @@ class DriftStats:
     over: str = "patches"
     patch_max: float | None = None
     refined_patch: int | None = None
+    matched_share: float | None = None
 
     def as_dict(self) -> dict:
         return {"median_px": self.median, "p95_px": self.p95, "max_px": self.max,
                 "measured_share": self.measured_share, "reliable": self.reliable,
                 "unreliable_reason": self.unreliable_reason, "over": self.over,
                 "patch_max_px": self.patch_max, "refined_patch_px": self.refined_patch,
+                "matched_share": self.matched_share,
                 "raw_median_px": self.raw_median, "raw_max_px": self.raw_max,
                 "mean_shift_px": None if self.mean_shift is None else list(self.mean_shift),
                 "patches": self.patches, "used": self.used, "incomplete": self.incomplete,
@@ -394,7 +400,8 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
                  normalization: str | None = None, recentre: bool = True,
                  prior: np.ndarray | Sequence[float] | None = None,
                  periodic: tuple[bool, bool] = (False, False),
-                 reach: float | None = None) -> PatchShifts:
+                 reach: float | None = None, select: np.ndarray | None = None
+                 ) -> PatchShifts:
     """Local shifts of ``moving`` against ``reference`` by correlation on patches.
 
     Parameters
@@ -443,6 +450,8 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
         looked for only that near the prior (at each of the two measurements), so that a
         refinement of a known field cannot jump to a far, wrong match (default: anywhere in
         the patch).
+    select : (n,) bool, optional
+        Measure only these patches of the grid (the others are returned ``"incomplete"``).
 
     Returns
     -------
@@ -509,6 +518,8 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
     complete = np.minimum(fin_a, fin_b) >= min_finite - 1e-12
     # a prior that points out of the image by more than a pixel: that content is not there
     complete &= np.abs(used_start - start).max(axis=1) <= 1
+    if select is not None:
+        complete &= np.broadcast_to(np.asarray(select, dtype=bool), (n,))
     start = used_start
     textured = (snr_a >= min_texture) & (snr_b >= min_texture)  # (n, c)
     status[~complete] = "incomplete"
@@ -815,8 +826,7 @@ def measured_share(shifts: PatchShifts, image: np.ndarray) -> float:
     return float((covered & fin).sum() / total) if total else 0.0
 
 
-MIN_SHARE = 0.7  # of the map, measured by image_drift's refinement level
-MIN_SHARE_COARSE = 0.5  # the same, for patches of the coarse-to-fine level alone
+MIN_SHARE = 0.5  # of the map matched by the coarse-to-fine patches (32 px, 90 % finite)
 
 
 def drift_verdict(share: float | None, used: int, min_share: float = MIN_SHARE
@@ -826,14 +836,15 @@ def drift_verdict(share: float | None, used: int, min_share: float = MIN_SHARE
     A map that follows the tissue shows the keyframe's pattern nearly everywhere, shifted:
     its patches match. Where most of the map matches nowhere (a map that lies off the tissue,
     a frame whose image changed), the patches that do match are a few places, or chance
-    matches, and their shifts are not the map's drift. Measured on the truth movies
-    (benchmarks/bench_truth.py, :func:`image_drift`'s default refinement): every map on the
-    tissue (shrinkwrap with and without pattern alignment, a rigid roll under the fixed map,
-    drifts of 0-40 px) measured at least 86 % of the map; the fixed map on a turn and on a bend
-    (the keyframe's surface up to 7-19 voxels off the tissue) 35-65 % from the frame where its
-    median read 14-80 % off the truth (82 % at a bend's frame 2, 30 % off). With the patches of
-    :func:`coarse_to_fine_shifts` alone (32 px, 90 % finite) the same cases measured at least
-    57 % and at most 48 % (:data:`MIN_SHARE_COARSE`).
+    matches, and their shifts are not the map's drift. :func:`image_drift` asks this of the
+    share matched by the patches of :func:`coarse_to_fine_shifts` (32 px, 90 % finite), before
+    the refinement, whose smaller patches near edges and later rounds also match where the map
+    does not follow. Measured on the truth movies (benchmarks/bench_truth.py): every map on
+    the tissue (shrinkwrap with and without pattern alignment, a rigid roll under the fixed
+    map; drifts of 0-40 px) matched at least 57 % of the map; the fixed map on a turn and on a
+    bend (the keyframe's surface up to 7-19 voxels off the tissue) at most 48 % from the frame
+    where its figures read 20-80 % off the truth (at a bend's frame 2, 60 %, with a median
+    30 % off, passes).
 
     Parameters
     ----------
@@ -853,7 +864,7 @@ def drift_verdict(share: float | None, used: int, min_share: float = MIN_SHARE
     Examples
     --------
     >>> drift_verdict(0.2, 12)
-    (False, 'only 20% of the map matched the other image (< 70%): not a drift of the map')
+    (False, 'only 20% of the map matched the other image (< 50%): not a drift of the map')
     >>> drift_verdict(0.9, 200)
     (True, None)
     """
@@ -933,7 +944,8 @@ def summarize_shifts(shifts: PatchShifts, *, smooth: bool = True,
 def refine_shifts(reference: np.ndarray, moving: np.ndarray, coarse: PatchShifts, *,
                   patch: int | None = None, step: int | None = None,
                   reach: float | None = None, min_finite: float = 0.5,
-                  periodic: tuple[bool, bool] = (False, False), **kwargs) -> PatchShifts:
+                  periodic: tuple[bool, bool] = (False, False), rounds: int = 3,
+                  **kwargs) -> PatchShifts:
     """Local shifts on a finer grid of smaller patches, each starting from a known field.
 
     Every patch is cut at the displacement that ``coarse`` (e.g.
@@ -958,8 +970,11 @@ def refine_shifts(reference: np.ndarray, moving: np.ndarray, coarse: PatchShifts
     min_finite : float
         Share of finite pixels a patch needs (default 0.5).
     periodic : (bool, bool)
+    rounds : int
+        Measurements: after the first, the patches left out are measured again from the field
+        of their measured neighbours (at most ``rounds - 1`` times, while some are gained).
     **kwargs
-        Passed to :func:`patch_shifts`.
+        Passed to :func:`patch_shifts` (``upsample`` default 10 here).
 
     Returns
     -------
@@ -981,12 +996,31 @@ def refine_shifts(reference: np.ndarray, moving: np.ndarray, coarse: PatchShifts
     p = max(8, int(coarse.patch) * 3 // 8 * 2) if patch is None else int(patch)
     st = max(1, int(coarse.patch) // 4) if step is None else int(step)
     reach = max(2.0, p / 4.0) if reach is None else float(reach)
+    kwargs.setdefault("upsample", 10)  # 0.1 px: a quarter of the matrix DFT's cost at 20
     _c, h, w = ref.shape
     rr, cc = np.meshgrid(_patch_starts(h, p, st), _patch_starts(w, p, st), indexing="ij")
     centers = np.column_stack([rr.ravel(), cc.ravel()]) + (p - 1) / 2.0
     prior = coarse.field_at(centers) if len(centers) else np.zeros((0, 2))
-    return patch_shifts(reference, moving, patch=p, step=st, prior=prior, periodic=periodic,
-                        reach=reach, min_finite=min_finite, **kwargs)
+    out = patch_shifts(reference, moving, patch=p, step=st, prior=prior, periodic=periodic,
+                       reach=reach, min_finite=min_finite, **kwargs)
+    for _ in range(int(rounds) - 1):
+        # patches that did not match start again from the field of their measured
+        # neighbours, a fine step away instead of a coarse patch: where the drift changes
+        # fast (a shear at the map's edge), the coarse field read there was off by more than
+        # the reach
+        todo = out.status != "used"
+        if not todo.any() or not out.used.any():
+            break
+        again = patch_shifts(reference, moving, patch=p, step=st, prior=out.field_at(centers),
+                             periodic=periodic, reach=reach, min_finite=min_finite,
+                             select=todo, **kwargs)
+        new = todo & again.used
+        if not new.any():
+            break
+        out = PatchShifts(out.centers, np.where(new[:, None], again.shifts, out.shifts),
+                          np.where(new, again.peak, out.peak),
+                          np.where(new, again.status, out.status), p, out.grid_shape)
+    return out
 
 
 def image_drift(reference: np.ndarray, moving: np.ndarray, *, smooth: bool = True,
@@ -1004,8 +1038,8 @@ def image_drift(reference: np.ndarray, moving: np.ndarray, *, smooth: bool = Tru
        the drift varies within one patch (the caps and the seam of a cylindrical map).
     3. :func:`summarize_shifts` over the measured pixels of the map (median, p95, and the
        99th percentile as the robust max), with the share of the map measured and the
-       verdict (:func:`drift_verdict`: ``reliable`` False below ``min_share``, default
-       :data:`MIN_SHARE` with the refinement, :data:`MIN_SHARE_COARSE` without).
+       verdict (:func:`drift_verdict` of the share the coarse-to-fine patches matched,
+       ``matched_share``: ``reliable`` False below ``min_share``, default :data:`MIN_SHARE`).
 
     Other keyword arguments go to :func:`coarse_to_fine_shifts` / :func:`patch_shifts`
     (``periodic`` may be 'auto' in both).
@@ -1029,16 +1063,18 @@ def image_drift(reference: np.ndarray, moving: np.ndarray, *, smooth: bool = Tru
         ps = coarse_to_fine_shifts(reference, moving, periodic=periodic, **kwargs)
     else:
         ps = patch_shifts(reference, moving, periodic=periodic, **kwargs)
-    fine_patch = None
+    matched = measured_share(ps, _as_cyx(reference, "reference"))
+    fine_patch, final = None, ps
     if refine:
         fine_kw = {k: v for k, v in kwargs.items() if k not in ("patch", "step", "levels")}
         fine = refine_shifts(reference, moving, ps, periodic=periodic, **fine_kw)
         if fine.used.any():  # else the coarse level's counts say why nothing was measured
-            ps, fine_patch = fine, fine.patch
-    if min_share is None:
-        min_share = MIN_SHARE if fine_patch is not None else MIN_SHARE_COARSE
-    st = summarize_shifts(ps, smooth=smooth, image=reference, min_share=min_share)
-    return dataclasses.replace(st, refined_patch=fine_patch)
+            final, fine_patch = fine, fine.patch
+    st = summarize_shifts(final, smooth=smooth, image=reference)
+    reliable, why = drift_verdict(matched, int(ps.used.sum()) if st.median is not None else 0,
+                                  MIN_SHARE if min_share is None else min_share)
+    return dataclasses.replace(st, refined_patch=fine_patch, matched_share=matched,
+                               reliable=reliable, unreliable_reason=why)
 
 
 def movie_drift(times: Sequence[int], keyframes: Mapping[int, int],

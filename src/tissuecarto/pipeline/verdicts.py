@@ -137,7 +137,7 @@ def frame_verdict(entry: dict, th: Thresholds, voxel_um: float | None = None) ->
             s = d.get(kind) or {}
             if s.get("reliable") is False:
                 what = "the previous frame" if kind == "previous" else "the keyframe"
-                share = _num(s.get("measured_share"))
+                share = _num(s.get("matched_share", s.get("measured_share")))
                 check.append(f"drift vs {what} unreliable"
                              + (f" ({share:.0%} of the map matched)" if share is not None
                                 else "") + ": not a drift figure")
