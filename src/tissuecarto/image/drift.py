@@ -974,7 +974,7 @@ def refine_shifts(reference: np.ndarray, moving: np.ndarray, coarse: PatchShifts
         Measurements: after the first, the patches left out are measured again from the field
         of their measured neighbours (at most ``rounds - 1`` times, while some are gained).
     **kwargs
-        Passed to :func:`patch_shifts` (``upsample`` default 10 here).
+        Passed to :func:`patch_shifts`.
 
     Returns
     -------
@@ -996,7 +996,6 @@ def refine_shifts(reference: np.ndarray, moving: np.ndarray, coarse: PatchShifts
     p = max(8, int(coarse.patch) * 3 // 8 * 2) if patch is None else int(patch)
     st = max(1, int(coarse.patch) // 4) if step is None else int(step)
     reach = max(2.0, p / 4.0) if reach is None else float(reach)
-    kwargs.setdefault("upsample", 10)  # 0.1 px: a quarter of the matrix DFT's cost at 20
     _c, h, w = ref.shape
     rr, cc = np.meshgrid(_patch_starts(h, p, st), _patch_starts(w, p, st), indexing="ij")
     centers = np.column_stack([rr.ravel(), cc.ravel()]) + (p - 1) / 2.0
