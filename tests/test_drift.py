@@ -416,52 +416,19 @@ def test_report_measures_a_non_uniform_drift_off_the_surface_layer(tmp_path):
     assert "Measured on projection layer(s) 0, 2" in (tmp_path / "report.html").read_text()
 
 
-def _bent_pair(h=256, w=256, top=48.0, seed=5, noise=0.03):
-    """A map pair whose pattern slides by a large, non-uniform field: along the columns
-    (periodic, a cylinder's azimuth) from 2 px at the top row to ``top`` px at the bottom
-    (quadratically: up to 11 px of change within one 32-px patch), and by a 3 px sine along
-    the rows. The top and bottom rows and a ragged band at the right edge are outside the map
-    (NaN), as the caps and the seam of a cylindrical UV layout. Returns both images (2
-    channels) and the true displacement (rows, cols) px at each reference pixel, with the map's
-    mask."""
-    from scipy import ndimage
-
-    rows, cols = np.mgrid[:h, :w].astype(np.float64)
-
-    def field(r, c):
-        return 3.0 * np.sin(2 * np.pi * c / w), 2.0 + (top - 2.0) * (r / (h - 1)) ** 2
-
-    img = texture((h, w), sigma=1.5, seed=seed, channels=2)
-    dr, dc = field(rows, cols)
-    mov = np.stack([ndimage.map_coordinates(img[k], [rows - dr, cols - dc], order=3,
-                                            mode="grid-wrap") for k in range(2)])
-    # the truth at the reference pixels y: the content at y is at x = y + d(x) in the moving
-    # image (a fixed point; the field's slope is below 0.4 px/px)
-    xr, xc = rows.copy(), cols.copy()
-    for _ in range(30):
-        fr, fc = field(xr, xc)
-        xr, xc = rows + fr, cols + fc
-    true = np.stack(field(xr, xc))
-    rng = np.random.default_rng(seed)
-    ragged = w - 6 - (3 * np.sin(rows[:, 0] / 7.0) + 3).astype(int)
-    mask = (rows >= 6) & (rows < h - 6) & (cols < ragged[:, None])
-    a = np.where(mask, img + noise * rng.standard_normal(img.shape), np.nan)
-    b = np.where(mask, mov + noise * rng.standard_normal(img.shape), np.nan)
-    return a, b, true, mask
-
-
 def test_drift_reads_a_large_non_uniform_field_median_and_robust_max():
     """Issue 21: the drift of a map pair whose slide varies from 2 to 48 px (11 px within one
     32-px patch near the bottom) across a cut (periodic columns) and edges: the reported
     median and robust max (the 99th percentile of the field over the map) agree with the true
     field's median and 99th percentile within max(0.5 px, 15 %), and the map is measured
-    nearly to its edges. Measured: median 12.92 / robust max 41.69 px against 13.66 / 45.23
+    nearly to its edges. Measured: median 12.93 / robust max 41.69 px against 13.66 / 45.23
     true, 95 % of the map measured (refinement: 24-px patches, step 8, three rounds); before
     (the coarse-to-fine 32-px patches alone, max of the patches) 10.80 / 31.12 px, 77 % of the
     map: the max 31 % low."""
     from tissuecarto.drift import image_drift
+    from tissuecarto.synthetic.drift_pairs import sheared_pair
 
-    a, b, true, mask = _bent_pair()
+    a, b, true, mask = sheared_pair()
     length = np.hypot(*true)[mask]
     t_med, t_p99 = np.median(length), np.percentile(length, 99)
     assert 12.0 < t_med < 17.0 and t_p99 > 45.0  # the case is what it says
@@ -476,26 +443,15 @@ def test_drift_reads_a_large_non_uniform_field_median_and_robust_max():
     assert abs(d.p95 - t_p95) <= tol(t_p95), (d.p95, t_p95)
 
 
-def _half_matching_pair(h=160, w=160, share=0.3, seed=3):
-    """A reference and a moving image of which only the left ``share`` of the columns shows
-    the reference's pattern (shifted by 2 px); the rest is an unrelated texture (as a map
-    lying off the tissue)."""
-    a = texture((h, w), seed=seed, channels=2)
-    other = texture((h, w), seed=seed + 100, channels=2)
-    b = fourier_shift(a, (0.0, 2.0))
-    cut = int(share * w)
-    b[:, :, cut:] = other[:, :, cut:]
-    return a, b
-
-
 def test_a_drift_measured_on_too_little_of_the_map_is_unreliable():
     """Issue 21: where only part of the map matches (here 30 % of it; on the truth movies the
     fixed map lying 7-19 voxels off the tissue matched 35-65 %), the figure is not a drift of
     the map: ``reliable`` is False with the reason, while a pair that matches everywhere is
     reliable."""
     from tissuecarto.drift import MIN_SHARE, drift_verdict, image_drift
+    from tissuecarto.synthetic.drift_pairs import partly_matching_pair
 
-    a, b = _half_matching_pair()
+    a, b = partly_matching_pair()
     d = image_drift(a, b, periodic=(False, False))
     assert d.used > 0 and d.matched_share < MIN_SHARE
     assert d.reliable is False and "of the map matched" in d.unreliable_reason
@@ -514,8 +470,9 @@ def test_report_marks_an_unreliable_drift_everywhere_it_shows(tmp_path):
     figures (unreliable) with a warning; the plot is drawn."""
     from tissuecarto.pipeline.verdicts import Thresholds, drift_worst, frame_verdict
     from tissuecarto.report import drift_summary, write_report
+    from tissuecarto.synthetic.drift_pairs import partly_matching_pair
 
-    a, b = _half_matching_pair()
+    a, b = partly_matching_pair()
     run = _fake_run(tmp_path, {0: a, 1: fourier_shift(a, (0.0, 0.4)), 2: b}, {0: 0, 1: 0, 2: 0})
     paths = write_report(run)
     doc = json.loads(paths["json"].read_text())
