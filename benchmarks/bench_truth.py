@@ -17,7 +17,10 @@ each regime (fixed, rigid, shrinkwrap, moebius, auto). Printed per frame: the tr
 error (the distance of each wrapped vertex from the forward image of its keyframe vertex),
 median and p95 in voxels; the report's drift against the keyframe (median, p95, max, px) beside
 the true UV drift of the well-mapped vertices (median, p95, p99), with the share of the map the
-drift measured. With ``--reference`` (and a venv
+drift measured, the share its coarse patches matched and its verdict (UNRELIABLE where too
+little of the map matched: not a drift figure). The reported robust max (p99 of the field over
+the measured map) is compared with the true p99 of the well-mapped vertices (issue 21:
+within max(0.5 px, 15 %)). With ``--reference`` (and a venv
 holding blender-tissue-cartography at ``--refvenv``) the reference library's tutorial chain
 (benchmarks/_ref_shrinkwrap.py) runs on the same meshes.
 
@@ -70,6 +73,8 @@ def evaluate(mv, wrapped, frames, voxel):
                      "drift_reported_p95_px": d.get("p95_px"),
                      "drift_reported_max_px": d.get("max_px"),
                      "drift_measured_share": d.get("measured_share"),
+                     "drift_matched_share": d.get("matched_share"),
+                     "drift_reliable": d.get("reliable"),
                      "drift_true_median_px": float(np.median(td)),
                      "drift_true_p95_px": float(np.percentile(td, 95)),
                      "drift_true_p99_px": float(np.percentile(td, 99))})
@@ -150,8 +155,8 @@ def main() -> int:
                 print(f"  {regime:10s} {secs:6.1f} s  worst median {worst_med:5.2f} vox, "
                       f"worst p95 {worst_p95:5.2f} vox; regimes "
                       f"{','.join(str(r['regime']) for r in rows[1:])}", flush=True)
-                print("     t  median  p95 (vox) | drift vs key px: reported med (p95, max) "
-                      "share / true med (p95, p99)", flush=True)
+                print("     t  median  p95 (vox) | drift vs key px: reported med (p95, robust "
+                      "max) share / true med (p95, p99) | matched share, verdict", flush=True)
                 for r in rows[1:]:
                     print(f"    {r['t']:2d}  {r['median_vox']:5.2f} {r['p95_vox']:5.2f}       | "
                           f"{_fmt(r['drift_reported_median_px'])} "
@@ -160,7 +165,10 @@ def main() -> int:
                           f"{_fmt(r['drift_measured_share'], 4)} / "
                           f"{_fmt(r['drift_true_median_px'])} "
                           f"({_fmt(r['drift_true_p95_px'])}, "
-                          f"{_fmt(r['drift_true_p99_px'])})", flush=True)
+                          f"{_fmt(r['drift_true_p99_px'])}) | "
+                          f"{_fmt(r['drift_matched_share'], 4)} "
+                          f"{'UNRELIABLE' if r['drift_reliable'] is False else ''}",
+                          flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     return 0
