@@ -382,14 +382,19 @@ def _fine_peak(spec: np.ndarray, p: int, upsample: int, reach: float | None = No
                ) -> tuple[np.ndarray, np.ndarray]:
     """Correlation peak (k, 2) px to ``1 / upsample`` px, and its value."""
     loc, val = _coarse_peak(spec, p, reach)
-    if upsample > 1:  # refine on an upsampled grid of 1.5 px around the coarse peak
-        region = int(np.ceil(1.5 * upsample))
+    # refine on an upsampled grid of 1.5 px around the coarse peak; with ``reach`` (the
+    # refinement level's many patches) in two stages, a quarter pixel over 1.5 px and then
+    # the full factor over 0.6 px: a sixth of the samples, the same peak
+    stages = [(upsample, 1.5)] if reach is None or upsample <= 4 else [(4, 1.5),
+                                                                       (upsample, 0.6)]
+    for up_f, span in (stages if upsample > 1 else []):
+        region = int(np.ceil(span * up_f))
         centre = region // 2
-        up = _upsampled_corr(spec, upsample, region, centre - loc * upsample)
+        up = _upsampled_corr(spec, up_f, region, centre - loc * up_f)
         flat = up.reshape(len(spec), -1)
         ub = flat.argmax(axis=1)
         fine = np.column_stack(np.unravel_index(ub, (region, region))).astype(np.float64)
-        loc = loc + (fine - centre) / upsample
+        loc = loc + (fine - centre) / up_f
         val = flat[np.arange(len(spec)), ub]
     return loc, val
 
@@ -483,11 +488,27 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
     rr, cc = rr.ravel(), cc.ravel()
     n = len(rr)
     centers = np.column_stack([rr + (patch - 1) / 2.0, cc + (patch - 1) / 2.0])
+    pick = None  # with ``select``, only those patches are cut and measured
+    if select is not None:
+        pick = np.flatnonzero(np.broadcast_to(np.asarray(select, dtype=bool), (n,)))
+        if prior is not None:
+            prior = np.broadcast_to(np.asarray(prior, dtype=np.float64), (n, 2))[pick]
+        rr, cc, n = rr[pick], cc[pick], len(pick)
     shifts = np.full((n, 2), np.nan)
     peak = np.full(n, np.nan)
     status = np.full(n, "used", dtype="<U11")
+
+    def result() -> PatchShifts:
+        if pick is None:
+            return PatchShifts(centers, shifts, peak, status, patch, grid_shape)
+        m = len(centers)
+        out_s, out_p = np.full((m, 2), np.nan), np.full(m, np.nan)
+        out_st = np.full(m, "incomplete", dtype="<U11")
+        out_s[pick], out_p[pick], out_st[pick] = shifts, peak, status
+        return PatchShifts(centers, out_s, out_p, out_st, patch, grid_shape)
+
     if n == 0:
-        return PatchShifts(centers, shifts, peak, status, patch, grid_shape)
+        return result()
 
     def sigma(img):
         s = noise_sigma(img)
@@ -518,15 +539,13 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
     complete = np.minimum(fin_a, fin_b) >= min_finite - 1e-12
     # a prior that points out of the image by more than a pixel: that content is not there
     complete &= np.abs(used_start - start).max(axis=1) <= 1
-    if select is not None:
-        complete &= np.broadcast_to(np.asarray(select, dtype=bool), (n,))
     start = used_start
     textured = (snr_a >= min_texture) & (snr_b >= min_texture)  # (n, c)
     status[~complete] = "incomplete"
     status[complete & ~textured.any(axis=1)] = "textureless"
     todo = np.flatnonzero(status == "used")
     if len(todo) == 0:
-        return PatchShifts(centers, shifts, peak, status, patch, grid_shape)
+        return result()
     weight = textured[todo].astype(np.float64)
     fa, fb = _spectra(ya[todo]), _spectra(yb[todo])
     whole = start[todo]
@@ -554,7 +573,7 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
         status[todo[gone]] = lost[gone]
         todo, fa, fb, weight, whole = (x[~gone] for x in (todo, fa, fb, weight, whole))
         if len(todo) == 0:
-            return PatchShifts(centers, shifts, peak, status, patch, grid_shape)
+            return result()
     spec, score = _cross(fa, fb, weight, normalization)
     loc, val = _fine_peak(spec, patch, upsample, reach)
     disp = whole - loc  # the correlation of fa * conj(fb) peaks at minus the displacement
@@ -563,7 +582,7 @@ def patch_shifts(reference: np.ndarray, moving: np.ndarray, *, patch: int = 32,
     peak[todo] = pk
     shifts[todo[ok]] = disp[ok]
     status[todo[~ok]] = "unmatched"
-    return PatchShifts(centers, shifts, peak, status, patch, grid_shape)
+    return result()
 
 
 def _downsample(img: np.ndarray, f: int) -> np.ndarray:
