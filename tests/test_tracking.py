@@ -101,11 +101,10 @@ def test_tracking_follows_a_turn_in_an_anisotropic_real_stack():
     err0 = np.linalg.norm(start.vertices - true, axis=1)
     out, rep = track_in_volume(start, vols[1], key, vols[0], target)
     err1 = np.linalg.norm(out.vertices - true, axis=1)
-    # the working grid has the finest voxel size, not the planes' spacing
-    assert rep["spacing_um"] == pytest.approx(vs[1], rel=1e-6)
+    # the working grid has the coarsest voxel side (the planes' spacing)
+    assert rep["spacing_um"] == pytest.approx(vs[0], rel=1e-6)
     assert rep["kept"]
-    # measured: 11.5 / 16.3 µm -> 1.03 / 3.60 µm median / p95 (1.93 / 6.56 on a grid of the
-    # planes' 6.7 µm spacing)
+    # measured: 11.5 / 16.3 µm -> 1.93 / 6.56 µm median / p95, 0.29 / 0.98 of a 6.7 µm voxel
     assert np.median(err0) > 8.0
-    assert np.median(err1) < 0.5 * vs[1], (np.median(err0), np.median(err1))
-    assert np.percentile(err1, 95) < 1.5 * vs[1]
+    assert np.median(err1) < 0.5 * vs[0], (np.median(err0), np.median(err1))
+    assert np.percentile(err1, 95) < 1.5 * vs[0]

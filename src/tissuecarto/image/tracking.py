@@ -30,8 +30,7 @@ How ``D`` is found:
    (else the wrap is returned as it was, with the reason).
 
 Both volumes are resampled onto one isotropic working grid over the reference mesh's box
-(voxel size the volumes' finest, so an anisotropic stack keeps its in-plane detail; coarser
-when the box would exceed ``max_voxels``),
+(voxel size at least the coarser volume's, coarser when the box would exceed ``max_voxels``),
 each channel normalized to its 1–99.5 % quantiles and the channels averaged.
 """
 
@@ -60,15 +59,15 @@ def _working_grid(reference: Mesh, mesh: Mesh, volumes, margin_vox: float, max_v
     """(origin (3,) µm, spacing µm, shape (3,) int) of the isotropic grid over both meshes'
     box plus a margin.
 
-    The spacing is the volumes' finest voxel size (anisotropic stacks keep their in-plane
-    detail, the planes are interpolated between), coarser only where the grid would exceed
-    ``max_voxels``. On the organoid stack (6.7 µm planes, 3.4 µm pixels) the finest spacing
-    halves the tracking error against the coarsest: 1.03 / 3.60 µm median / p95 against
-    1.93 / 6.56 µm for a 6° turn the surface cannot show."""
+    The spacing is the volumes' coarsest voxel side (the flow's window and smoothing are in
+    grid voxels). A finer grid was measured: on the organoid stack (6.7 µm planes, 3.4 µm
+    pixels) the finest spacing halves the error of a 6° turn (1.03 / 3.60 against 1.93 / 6.56
+    µm median / p95), but on the synthetic movies (2 x 1 x 1 µm voxels, spots) it costs the
+    Moebius frames' p95 (0.72 -> 1.24 µm), and so does the geometric mean."""
     pts = np.concatenate([np.asarray(reference.vertices, float), np.asarray(mesh.vertices,
                                                                            float)])
     lo, hi = pts.min(axis=0), pts.max(axis=0)
-    h = min(float(np.min(np.asarray(v.voxel_size, float))) for v in volumes)
+    h = max(float(np.max(np.asarray(v.voxel_size, float))) for v in volumes)
     for _ in range(8):  # a coarser spacing until the grid fits
         pad = margin_vox * h
         shape = np.ceil((hi - lo + 2 * pad) / h).astype(int) + 1
