@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tissuecarto.synthetic.truth import Bend, Constrict, Growth, Roll, Shift, Turn
+from tissuecarto.synthetic.truth import Bend, Constrict, Growth, Jump, Roll, Shift, Turn
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 needs_data = pytest.mark.skipif(not (DATA / "embryo_tiny.tif").is_file(),
@@ -38,6 +38,12 @@ def test_every_motion_has_an_exact_inverse():
     p = np.array([[50.0, 0.0, 0.0], [0.0, 0.0, 50.0]])
     w = Constrict(0.35, 40.0).forward(p, 1.0)
     assert np.linalg.norm(w, axis=1) == pytest.approx(32.5)
+    # a jump: nothing before its time, all of it from then on, and exactly undone
+    jump = Jump(Roll(30.0), at=4 / 7)
+    for s in (0.0, 3 / 7, 4 / 7, 1.0):
+        whole = 1.0 if s >= 4 / 7 else 0.0
+        assert np.abs(jump.forward(q, s) - Roll(30.0).forward(q, whole)).max() < 1e-12
+        assert np.abs(jump.inverse(jump.forward(q, s), s) - q).max() < 1e-9
 
 
 @pytest.fixture(scope="module")
