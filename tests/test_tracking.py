@@ -111,7 +111,7 @@ def test_a_slide_of_20_px_in_one_frame_is_captured(rolling_ellipsoid):
     out, rep = track_in_volume(start, vols[1], key, vols[0], target, max_voxels=150_000)
     err1 = _errors(mv, out)
     # the global turn found the roll and the flow refined it; voxels are 1 µm, the grid
-    # 1.3 µm. Measured: 11.6 / 12.9 µm -> 0.08 / 0.20 µm (the flow alone: 11.5 / 17.0)
+    # 1.57 µm. Measured: 11.6 / 12.9 µm -> 0.08 / 0.20 µm (the flow alone: 11.5 / 17.0)
     assert rep["search"]["adopted"] and rep["kept"]
     assert abs(np.linalg.norm(rep["search"]["rotvec_deg"]) - 30.0) < 3.0
     assert np.median(err0) > 10.0
