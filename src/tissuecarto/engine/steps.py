@@ -120,6 +120,13 @@ Pattern = tuple  # (volume of this frame, reference wrap, reference frame's volu
 #: between the slides from the tracked and the untracked wrap; it goes to the tracked one (20x
 #: the spread between BLAS kernels; on the real-embryo bend movie both rules chose the same).
 TRACK_TIE = 0.01
+#: Voxels (median over the vertices): a Moebius frame's slides from its own wrap and from its
+#: followed neighbour that end this close agree, and the image cannot tell them apart (on
+#: bench_movie's anisotropic egg their residuals differ by up to 3 % either way, and the own
+#: one is closer to the truth at every frame but the first); the own one is kept, since the
+#: followed one carries the neighbour's error on, frame after frame. Where the own slide
+#: fails (the real-embryo bend: 2-4 voxels apart), the residual chooses.
+FOLLOW_AGREE = 1.0
 
 
 def align_pattern(mesh: Mesh, extra: dict, target: Mesh, options: PatternOptions,
@@ -133,7 +140,9 @@ def align_pattern(mesh: Mesh, extra: dict, target: Mesh, options: PatternOptions
     (:func:`track_pattern`) and slid as well; of the two slides, the one whose image matches
     the reference's better is kept (within ``TRACK_TIE``, the tracked one). The tracking's
     capture range is about a frame's motion, so it needs a warm start: ``track`` False (a
-    Moebius frame made from the keyframe alone, ``pattern_start = 'wrap'``) skips it."""
+    Moebius frame made from the keyframe alone, ``pattern_start = 'wrap'``) skips it. A
+    followed neighbour's slide that ends within ``FOLLOW_AGREE`` voxels of the frame's own
+    one is not kept: the two agree, and the own one does not carry the neighbour's error."""
     if pattern is None:
         return mesh, extra
     volume, ref_mesh, ref_volume = pattern  # ref_mesh / ref_volume: one, or a tuple of them
@@ -165,8 +174,16 @@ def align_pattern(mesh: Mesh, extra: dict, target: Mesh, options: PatternOptions
             aligned_t, rep_t = slide(tracked)
             r_t, r_u = rep_t.get("residual_end"), rep.get("residual_end")
             chosen = r_t is None or r_u is None or r_t <= r_u * (1.0 + TRACK_TIE)
+            how = {}
+            if followed is not None:  # slides that agree: the one not carried from the neighbour
+                voxel = float(np.max(np.asarray(volume.voxel_size, dtype=np.float64)))
+                apart = float(np.median(np.linalg.norm(aligned_t.vertices - aligned.vertices,
+                                                       axis=1))) / voxel
+                how = {"apart_voxels": apart, "chosen_by": "agreement"
+                       if apart <= FOLLOW_AGREE else "residual"}
+                chosen = chosen and apart > FOLLOW_AGREE
             extra = dict(extra, track=dict(extra.get("track") or {}, chosen=bool(chosen),
-                                           residual_tracked=r_t, residual_untracked=r_u))
+                                           residual_tracked=r_t, residual_untracked=r_u, **how))
             if chosen:
                 aligned, rep = aligned_t, rep_t
     except NUMERICAL_FAILURES as exc:  # an ill-posed system: the frame keeps its wrap
