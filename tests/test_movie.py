@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from tissuecarto.config import load_config, parse_config
+from tissuecarto.engine.steps import FOLLOW_AGREE
 from tissuecarto.errors import ConfigError
 from tissuecarto.io import read_mesh, write_mesh
 from tissuecarto.movie import plan_sources, run_movie
@@ -353,6 +354,13 @@ def test_moebius_frames_align_to_the_keyframe_pattern(tmp_path):
                 assert ps["mismatch"][ps["chosen"]] == min(ps["mismatch"].values())
                 assert (f["step"]["pattern"].get("start") == "neighbour") == (
                     ps["chosen"] != "own")
+            # the neighbour followed into each frame slides to where the frame's own wrap
+            # does (within FOLLOW_AGREE): the image cannot tell them apart, and the own
+            # one, which does not carry the neighbour's error on, is kept
+            for f in res.frames[1:]:
+                tr = f["step"]["track"]
+                assert tr["apart_voxels"] <= FOLLOW_AGREE, tr
+                assert tr["chosen_by"] == "agreement" and not tr["chosen"], tr
             # resumable: nothing redone, and a frame redone gives the same wrap
             again = run_movie(cfg, workers=1, progress=False, report=False)
             assert again.skipped["wrap"] == cfg.times and not again.done["wrap"]

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tissuecarto.engine.steps import FOLLOW_AGREE
 from tissuecarto.synthetic.truth import Bend, Constrict, Growth, Roll, Shift, Turn
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
@@ -213,3 +214,9 @@ def test_the_map_follows_a_bending_constricting_tissue(bend_movie, regime, tmp_p
         assert np.median(err[i]) <= 0.6 and np.percentile(err[i], 95) <= 1.8, \
             (regime, i, np.median(err[i]), np.percentile(err[i], 95))
         assert "track" in fr["steps"], fr["steps"]
+        if regime == "moebius":
+            # the frame's own Moebius wrap slides to 2.7 / 4.0 voxels off (measured), the
+            # neighbour followed into it to 0.3: they do not agree, and the image chooses
+            tr = fr["step"]["track"]
+            assert tr["apart_voxels"] > FOLLOW_AGREE and tr["chosen_by"] == "residual", tr
+            assert tr["chosen"], tr
