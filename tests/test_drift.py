@@ -237,11 +237,13 @@ def test_report_records_plots_and_flags_drift(tmp_path):
         d = fr[t]["drift"]
         assert d["keyframe"]["median_px"] == pytest.approx(cols[t], abs=0.06)
         assert d["previous"]["median_px"] == pytest.approx(cols[t] - cols[t - 1], abs=0.06)
-        # 7 x 7 patches of 32 px, step 16; at 2.1 px the right column's content leaves the
-        # image, but the texture is periodic (a seam), so it is measured across the seam
-        assert d["keyframe"]["patches"] == 49
-        assert d["keyframe"]["used"] == 49
+        # refined on 14 x 14 patches of 24 px, step 8 (from 7 x 7 of 32 px, step 16); at
+        # 2.1 px the right column's content leaves the image, but the texture is periodic (a
+        # seam), so it is measured across the seam
+        assert d["keyframe"]["patches"] == 196 and d["keyframe"]["refined_patch_px"] == 24
+        assert d["keyframe"]["used"] == 196
         assert d["keyframe"]["measured_share"] == pytest.approx(1.0)
+        assert d["keyframe"]["reliable"] is True and d["reliable"] is True
     # frame 3: 2.1 px from the keyframe and 1.5 px from frame 2, over the 1 px median limit
     assert [f["t"] for f in flagged_frames(run.frames)] == [3]
     assert doc["summary"]["drift"] == {"thresholds_px": {"median": 1.0, "max": 3.0},
@@ -412,3 +414,84 @@ def test_report_measures_a_non_uniform_drift_off_the_surface_layer(tmp_path):
         assert d["measured_share"] > 0.9
         assert f["drift"]["layers"] == [0, 2]
     assert "Measured on projection layer(s) 0, 2" in (tmp_path / "report.html").read_text()
+
+
+def test_drift_reads_a_large_non_uniform_field_median_and_robust_max():
+    """Issue 21: the drift of a map pair whose slide varies from 2 to 48 px (11 px within one
+    32-px patch near the bottom) across a cut (periodic columns) and edges: the reported
+    median and robust max (the 99th percentile of the field over the map) agree with the true
+    field's median and 99th percentile within max(0.5 px, 15 %), and the map is measured
+    nearly to its edges. Measured: median 12.93 / robust max 41.69 px against 13.66 / 45.23
+    true, 95 % of the map measured (refinement: 24-px patches, step 8, three rounds); before
+    (the coarse-to-fine 32-px patches alone, max of the patches) 10.80 / 31.12 px, 77 % of the
+    map: the max 31 % low."""
+    from tissuecarto.drift import image_drift
+    from tissuecarto.synthetic.drift_pairs import sheared_pair
+
+    a, b, true, mask = sheared_pair()
+    length = np.hypot(*true)[mask]
+    t_med, t_p99 = np.median(length), np.percentile(length, 99)
+    assert 12.0 < t_med < 17.0 and t_p99 > 45.0  # the case is what it says
+    d = image_drift(a, b, patch=32, step=16)
+    tol = lambda x: max(0.5, 0.15 * x)
+    assert abs(d.median - t_med) <= tol(t_med), (d.median, t_med)
+    assert abs(d.max - t_p99) <= tol(t_p99), (d.max, t_p99)
+    assert d.over == "pixels" and d.refined_patch == 24
+    assert d.measured_share > 0.9 and d.reliable is True and d.unreliable_reason is None
+    # the stats are the field's, pixel by pixel: the p95 too
+    t_p95 = np.percentile(length, 95)
+    assert abs(d.p95 - t_p95) <= tol(t_p95), (d.p95, t_p95)
+
+
+def test_a_drift_measured_on_too_little_of_the_map_is_unreliable():
+    """Issue 21: where only part of the map matches (here 30 % of it; on the truth movies the
+    fixed map lying 7-19 voxels off the tissue matched 35-65 %), the figure is not a drift of
+    the map: ``reliable`` is False with the reason, while a pair that matches everywhere is
+    reliable."""
+    from tissuecarto.drift import MIN_SHARE, drift_verdict, image_drift
+    from tissuecarto.synthetic.drift_pairs import partly_matching_pair
+
+    a, b = partly_matching_pair()
+    d = image_drift(a, b, periodic=(False, False))
+    assert d.used > 0 and d.matched_share < MIN_SHARE
+    assert d.reliable is False and "of the map matched" in d.unreliable_reason
+    assert d.as_dict()["reliable"] is False
+    whole = image_drift(a, fourier_shift(a, (0.0, 2.0)), periodic=(False, False))
+    assert whole.reliable is True and whole.measured_share > 0.9
+    assert whole.median == pytest.approx(2.0, abs=0.1)
+    assert drift_verdict(None, 5) == (None, None)
+    assert drift_verdict(0.9, 0)[0] is False
+
+
+def test_report_marks_an_unreliable_drift_everywhere_it_shows(tmp_path):
+    """The report never shows an unreliable drift as a drift figure: the frame entry says
+    ``reliable: false`` with the reason, it is not compared with the thresholds (its numbers
+    stay, marked), the verdict and the command-line summary warn, and the HTML marks the
+    figures (unreliable) with a warning; the plot is drawn."""
+    from tissuecarto.pipeline.verdicts import Thresholds, drift_worst, frame_verdict
+    from tissuecarto.report import drift_summary, write_report
+    from tissuecarto.synthetic.drift_pairs import partly_matching_pair
+
+    a, b = partly_matching_pair()
+    run = _fake_run(tmp_path, {0: a, 1: fourier_shift(a, (0.0, 0.4)), 2: b}, {0: 0, 1: 0, 2: 0})
+    paths = write_report(run)
+    doc = json.loads(paths["json"].read_text())
+    fr = {f["t"]: f for f in doc["frames"]}
+    assert fr[1]["drift"]["reliable"] is True and fr[1]["drift"]["unreliable"] == []
+    d2 = fr[2]["drift"]
+    assert d2["reliable"] is False and d2["keyframe"]["reliable"] is False
+    assert d2["flagged"] is True
+    assert any("vs keyframe (t=0) unreliable" in r for r in d2["reasons"])
+    assert not any(r.startswith(("median", "max")) and "keyframe" in r for r in d2["reasons"])
+    # backwards compatible: the numbers are still there, under their old names
+    assert d2["keyframe"]["median_px"] is not None and "max_px" in d2["keyframe"]
+    v = frame_verdict(fr[2], Thresholds())
+    assert v["verdict"] == "check"
+    assert any(r.startswith("drift vs the keyframe unreliable") for r in v["reasons"])
+    assert drift_worst(fr[2], "median_px")[1] != "keyframe"
+    lines = drift_summary(run.frames)
+    assert any(ln.startswith("drift: WARNING: 1 frame(s) with an unreliable drift") and
+               ln.endswith(": 2") for ln in lines), lines
+    page = paths["html"].read_text()
+    assert "(unreliable)" in page and "Warning: the drift of frame(s) 2 is unreliable" in page
+    assert paths["drift"].read_bytes()[:4] == b"\x89PNG"
