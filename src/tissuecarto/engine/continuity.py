@@ -379,7 +379,8 @@ def follow_pose(start: Mesh, target: Mesh, kind: str, context: FrameContext, *,
         ``chosen`` ('continued', or 'search' when the continued pose failed), ``chosen_by``
         ('fit': the best fit, alone; 'continuity': of near-tied candidates the nearest the
         neighbour's pose; 'pattern': the one whose image matched best), ``chosen_source``
-        ('continued', 'damped', 'point', 'held' or 'inertia'), ``voxel_um``, ``voxel_from``,
+        ('continued', 'damped', 'point', each also with :data:`FREE` appended, 'held' or
+        'inertia'), ``voxel_um``, ``voxel_from``,
         ``continued_voxels`` (the continued pose's trimmed distance, voxels),
         ``fail_voxels`` (the threshold), ``rounds`` and ``candidates`` (each one's
         ``source``, ``score_voxels``, ``rotation_deg`` from the neighbour's pose, ``tied``,
