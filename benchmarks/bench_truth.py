@@ -9,6 +9,9 @@ Movies (``tissuecarto.synthetic.truth``, 8 frames of ``../shared/data/real/embry
 * ``bend``: a bend to 60° and a 35 % waist at frame 7, 1°/frame roll, small drift;
 * ``growth``: anisotropic growth (+3 %/frame along the long axis, +1 % across);
 * ``holes``: ``roll`` with two holes cut in the targets of frames 2 and 5;
+* ``jump_round``: ``jump`` on a synthetic spotted ellipsoid round in cross-section (1 µm
+  voxels), whose surface cannot show the roll (the embryo's can: its registration already
+  catches the 30° jump);
 * ``organoid``: the organoid stack (``organoid_small.tif``, beta-catenin, every other plane:
   6.7 µm planes against 3.4 µm pixels) rolled 5° a frame, 5 frames; errors in its coarsest
   voxel (6.7 µm).
@@ -52,10 +55,30 @@ from tissuecarto.movie import run_movie
 from tissuecarto.synthetic.truth import load_organoid, truth_movie
 
 MOVIES = {"roll": ("roll", ()), "jump": ("jump", ()), "turn": ("turn", ()), "bend": ("bend", ()),
-          "growth": ("growth", ()), "holes": ("roll", (2, 5)), "organoid": ("roll", ())}
+          "growth": ("growth", ()), "holes": ("roll", (2, 5)), "organoid": ("roll", ()),
+          "jump_round": ("jump", ())}
 #: The organoid (anisotropic voxels) keeps to 5 frames: its thin disk, rolled further, no
 #: longer segments as one closed surface of genus 0 (a tunnel opens through it)
 ORGANOID_FRAMES = 5
+def round_body():
+    """A spotted ellipsoid round in cross-section (90 x 50 x 50 µm, long axis y, 1 µm voxels),
+    filled so that it segments as a solid: a roll about its long axis leaves its surface as it
+    was (synthetic, not real data)."""
+    from scipy import ndimage
+
+    from tissuecarto.synthetic import Rigid, synthetic_movie
+
+    sm = synthetic_movie(shape="ellipsoid", deformation=[Rigid(angle=0.0)], n_frames=1,
+                         n_vertices=2000, channels=("spots",), n_spots=300,
+                         voxel_size=(1.0, 1.0, 1.0), seed=3)
+    v0 = sm.volumes[0][0]
+    c = sm.meshes[0].vertices.mean(axis=0)
+    z, y, x = np.indices(v0.shape).astype(float)
+    inside = ((z - c[0]) / 44.0) ** 2 + ((y - c[1]) / 24.0) ** 2 + ((x - c[2]) / 24.0) ** 2 < 1
+    v0 = v0 + 0.4 * ndimage.gaussian_filter(inside.astype(np.float32), 1.0)
+    return np.ascontiguousarray(v0.transpose(1, 0, 2))
+
+
 REGIMES = ("fixed", "rigid", "shrinkwrap", "moebius", "auto")
 GRID = 256
 
@@ -120,6 +143,9 @@ def main() -> int:
                 vol, vs = load_organoid(z_step=2)
                 mv = truth_movie(kind, n_frames=min(args.frames, ORGANOID_FRAMES), rate=5.0,
                                  volume=vol, voxel_size=vs, long_axis=1)
+            elif name == "jump_round":  # a body whose surface cannot show the roll at all
+                mv = truth_movie(kind, n_frames=args.frames, rate=5.0, volume=round_body(),
+                                 voxel_size=(1.0, 1.0, 1.0), long_axis=1)
             else:
                 mv = truth_movie(kind, n_frames=args.frames, rate=5.0, holes=holes)
             voxel = float(mv.voxel_size.max())
