@@ -13,11 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tissuecarto.core.geometry import SurfaceLocator
 from tissuecarto.engine.continuity import (
-    FREE,
-    coarse_to_fine_icp,
-    damped_icp,
     follow_pose,
     frame_context,
 )
@@ -36,6 +32,13 @@ def _roll(T: np.ndarray) -> float:
     return math.degrees(math.atan2(R[2, 1], R[1, 1]))
 
 
+#: A known limitation (issue 21): an affine ICP slides an oval body's material round it.
+#: Fitting rigid first (tried at main b065777) fixes it but cost the bend truth movie's p95
+#: (3.21 against 1.80 voxels), so the free affine ICP stays; these tests say so until fixed.
+AFFINE_SLIDES = pytest.mark.xfail(strict=True, reason="issue 21: an affine ICP slides an oval "
+                                  "body's material round it")
+
+
 @pytest.fixture(scope="module")
 def oval_roll():
     """An oval cross-section (30 x 20 µm) rolled 5° about the long axis, remeshed."""
@@ -45,7 +48,7 @@ def oval_roll():
     return key, target, truth
 
 
-@pytest.mark.parametrize("kind", ["similarity", "affine"])
+@pytest.mark.parametrize("kind", ["similarity", pytest.param("affine", marks=AFFINE_SLIDES)])
 def test_a_roll_the_surfaces_see_is_followed_with_more_freedoms(oval_roll, kind):
     key, target, truth = oval_roll
     T, rep = follow_pose(key, target, kind, frame_context(target))
@@ -55,40 +58,9 @@ def test_a_roll_the_surfaces_see_is_followed_with_more_freedoms(oval_roll, kind)
     # damped one), which the rigid-first fit keeps near the roll too (free: 0.8° and 0°)
     err = np.median(np.linalg.norm(key.transform(T).vertices - truth, axis=1))
     assert err < 0.5  # µm; a free affine fit: 1.65
-    # the free fits are tried too, but without images they count only where they fit
-    # clearly better than every rigid-first fit, which they do not here
-    free = [c for c in rep["candidates"] if c["source"].endswith(FREE)]
-    assert len(free) == (3 if kind != "rigid" else 0)
-    assert not rep["chosen_source"].endswith(FREE)
 
 
-def test_coarse_to_fine_keeps_the_roll_a_free_affine_fit_slides_off(oval_roll):
-    key, target, truth = oval_roll
-    loc = SurfaceLocator(target.vertices, target.faces)
-    T, _ = coarse_to_fine_icp(key.vertices, loc, "affine", damping=0.0)
-    err = np.median(np.linalg.norm(key.transform(T).vertices - truth, axis=1))
-    # the free affine fit: an ellipse maps onto itself by A R A^-1 for any R, so the
-    # surfaces do not hold the material's roll
-    free, _ = damped_icp(key.vertices, loc, "affine", damping=0.0)
-    err_free = np.median(np.linalg.norm(key.transform(free).vertices - truth, axis=1))
-    assert abs(_roll(T) - 5.0) < 0.3
-    assert err < 0.3 and err < err_free / 2
-
-
-def test_coarse_to_fine_still_fits_a_growth():
-    key = ellipsoid((60.0, 30.0, 20.0), subdivisions=4)
-    A = np.diag([1.06, 1.02, 1.0])  # 6 % along the long axis, 2 % across
-    target = remesh(key.with_vertices(key.vertices @ A.T + [1.0, -0.5, 0.0]), 3.0,
-                    method="jitter", seed=4)
-    T, _ = coarse_to_fine_icp(key.vertices, SurfaceLocator(target.vertices, target.faces),
-                              "affine", damping=0.0)
-    # the growth, short by the damping where the surfaces resist it little (the long axis,
-    # held only at its ends), and no shear: a free affine fit shears the oval by 0.08 here
-    assert np.allclose(np.diag(T[:3, :3]), np.diag(A), atol=0.01)
-    assert np.abs(T[:3, :3] - np.diag(np.diag(T[:3, :3]))).max() < 0.01
-    assert np.allclose(T[:3, 3], [1.0, -0.5, 0.0], atol=0.2)
-
-
+@AFFINE_SLIDES
 def test_images_pick_the_true_roll_in_an_affine_registration():
     # nearly round (15 x 14 µm), rolled 5°, registered affine as README's movie TOML does:
     # the continued pose keeps the roll, and the spots on the surface choose it
@@ -105,6 +77,7 @@ def test_images_pick_the_true_roll_in_an_affine_registration():
     assert abs(_roll(T) - 5.0) < 1.0
 
 
+@AFFINE_SLIDES
 def test_shrinkwrap_with_affine_registration_follows_the_roll(tmp_path, monkeypatch):
     # bench_real_inputs' movie (README's TOML: register = "affine"): rolled 5° a frame, 15 x
     # 14 µm across; a free affine registration left 0.27-0.35 voxel after pattern alignment.

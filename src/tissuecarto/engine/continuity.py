@@ -12,12 +12,7 @@ compounding). So a frame's registration is:
    stays where the neighbour was in the directions the surfaces do not resist (the roll of a
    nearly round body under a bend, where the free one slides); and a point-to-point ICP to
    the nearest vertices from the same pose (it holds a growth along a smooth body); with
-   images, the neighbour's pose itself (a bend the registration would turn the body for).
-   Each ICP is rigid first, a similarity's or affine's other freedoms then fitted from that
-   rigid pose, damped towards it (:func:`coarse_to_fine_icp`): a free affine fit slides an
-   oval body's material round it, which the surfaces do not see. The same three ICPs with
-   the other freedoms free from the start (named ``...-free``, :data:`FREE`) are candidates
-   too: a bend can need the shear the rigid-first fit holds back;
+   images, the neighbour's pose itself (a bend the registration would turn the body for);
 2. **failure test**: the continued pose fails when the smaller symmetric trimmed distance
    of the two to the target (:func:`~tissuecarto.engine.toolkit.trimmed_score`: the mean of
    the closest 70 % both ways) is above :data:`POSE_FAIL` voxels (the frame's own voxel
@@ -31,12 +26,8 @@ compounding). So a frame's registration is:
    (:func:`tissuecarto.stabilize.pattern_mismatch`, coarsely smoothed), else the one nearest
    the neighbour's pose (rotation angle). Mismatches within :data:`MISMATCH_TIE` and turns
    within :data:`TURN_TIE_DEG` are ties, broken by :mod:`tissuecarto.core.ties`' rule (the
-   smaller turn, then the candidates' order: the continued pose first), not by rounding.
-   Without images, the free fits count only where they fit clearly better than every
-   rigid-first fit (none of those within the tie of the best): the surfaces alone cannot
-   tell a slide round an oval body from no slide, and the fewer freedoms are then kept. A
-   motion the surfaces see (a roll of a body whose cross-section is not round) makes its
-   ICP fit clearly better, and it wins.
+   smaller turn, then the candidates' order: the continued pose first), not by rounding. A motion the surfaces see (a roll of a body
+   whose cross-section is not round) makes the free ICP fit clearly better, and it wins.
 
 Every frame's report gets ``pose`` (what was tried, the scores in voxels, what chose).
 """
@@ -56,12 +47,10 @@ from ..core.ties import tie_break
 
 __all__ = [
     "DAMPING",
-    "FREE",
     "POSE_FAIL",
     "POSE_TIE",
     "TIE_RATIO",
     "FrameContext",
-    "coarse_to_fine_icp",
     "current",
     "damped_icp",
     "follow_pose",
@@ -77,9 +66,6 @@ MISMATCH_TIE = 0.01  # image mismatches within 1 % of the best tell nothing apar
 TURN_TIE_DEG = 0.05  # rotations within 0.05 degrees of each other are the same pose
 DAMPING = 0.02  # weight of the pull towards the neighbour's pose, per point
 _ITERATIONS, _TOLERANCE = 40, 1e-3  # damped ICP rounds; stop when the pose moves < tol voxel
-#: Suffix of the candidates whose extra freedoms (scale, shear) were fitted free from the
-#: neighbour's pose, not after a rigid fit (:func:`coarse_to_fine_icp`)
-FREE = "-free"
 _POINTS = 2000  # points matched by the damped ICP (an even subsample)
 _COARSE_SIGMA = 1.0  # voxels: the smoothing of the images that tell near-tied poses apart
 _KINDS = {"affine": (True, True), "similarity": (True, False), "rigid": (False, False)}
@@ -292,48 +278,6 @@ def damped_icp(points: np.ndarray, locator: SurfaceLocator, kind: str = "rigid",
     return T, k
 
 
-def coarse_to_fine_icp(points: np.ndarray, locator: SurfaceLocator, kind: str = "rigid",
-                       initial: np.ndarray | None = None, damping: float = DAMPING,
-                       trim: float | None = None, scale: float = 1.0,
-                       iterations: int = _ITERATIONS) -> tuple[np.ndarray, int]:
-    """:func:`damped_icp` rigid first (with ``damping`` towards ``initial``), then, for a
-    similarity or affine ``kind``, its other freedoms from that rigid pose, damped by
-    :data:`DAMPING` towards it.
-
-    The rigid motion is what the surfaces tell best: an affine fit of a body with an
-    elliptical cross-section has a direction the surfaces do not resist at all (any
-    ``A R A^-1`` of the ellipse's own linear map ``A`` and a rotation ``R`` about its axis
-    maps it onto itself), along which a free affine ICP slides the material round the body
-    (a 5° roll of an ellipsoid with semi-axes 30, 15, 14 µm registered affine from the
-    neighbour's pose came out 2.5°: 1.3 µm off). Fitted after the rigid pose and damped
-    towards it, the scale and shear take only what the surfaces resist (a growth, a
-    shear), short by about ``DAMPING`` over the surfaces' stiffness in that direction.
-
-    Returns
-    -------
-    T : (4, 4) float64
-    rounds : int
-        Both stages' rounds together.
-
-    Examples
-    --------
-    >>> from tissuecarto.synthetic import ellipsoid
-    >>> m = ellipsoid((30.0, 20.0, 15.0), 3)
-    >>> grown = m.with_vertices(m.vertices * 1.05 + [1.0, 0.0, 0.0])
-    >>> T, _ = coarse_to_fine_icp(m.vertices, SurfaceLocator(grown.vertices, grown.faces),
-    ...                           "similarity", damping=0.0)
-    >>> bool(abs(np.cbrt(np.linalg.det(T[:3, :3])) - 1.05) < 0.005)
-    True
-    """
-    T, k = damped_icp(points, locator, "rigid", initial, damping=damping, trim=trim,
-                      scale=scale, iterations=iterations)
-    if kind == "rigid":
-        return T, k
-    T, k2 = damped_icp(points, locator, kind, T, damping=DAMPING, trim=trim, scale=scale,
-                       iterations=iterations)
-    return T, k + k2
-
-
 def locator_normals(locator: SurfaceLocator) -> np.ndarray:
     """(f, 3) unit face normals of a locator's surface."""
     v, f = locator.vertices, locator.faces
@@ -379,8 +323,7 @@ def follow_pose(start: Mesh, target: Mesh, kind: str, context: FrameContext, *,
         ``chosen`` ('continued', or 'search' when the continued pose failed), ``chosen_by``
         ('fit': the best fit, alone; 'continuity': of near-tied candidates the nearest the
         neighbour's pose; 'pattern': the one whose image matched best), ``chosen_source``
-        ('continued', 'damped', 'point', each also with :data:`FREE` appended, 'held' or
-        'inertia'), ``voxel_um``, ``voxel_from``,
+        ('continued', 'damped', 'point', 'held' or 'inertia'), ``voxel_um``, ``voxel_from``,
         ``continued_voxels`` (the continued pose's trimmed distance, voxels),
         ``fail_voxels`` (the threshold), ``rounds`` and ``candidates`` (each one's
         ``source``, ``score_voxels``, ``rotation_deg`` from the neighbour's pose, ``tied``,
@@ -402,37 +345,21 @@ def follow_pose(start: Mesh, target: Mesh, kind: str, context: FrameContext, *,
     N = np.eye(4) if neighbour is None else np.asarray(neighbour, dtype=np.float64)
     cands, rounds = [], {}
     for name, damping in (("continued", 0.0), ("damped", DAMPING)):
-        T, rounds[name] = coarse_to_fine_icp(start.vertices, loc, kind, N, damping=damping,
-                                             trim=trim, scale=vox)
+        T, rounds[name] = damped_icp(start.vertices, loc, kind, N, damping=damping, trim=trim,
+                                     scale=vox)
         cands.append((name, T))
     if context.pattern is not None:  # with images, not moving at all competes too
         cands.append(("held", N))
     # and point to point to the nearest vertices from the same pose: it holds what the
-    # nearest-vertex matches hold (a growth along a smooth body) and slides less there;
-    # rigid first, then the kind's other freedoms from there (as coarse_to_fine_icp)
+    # nearest-vertex matches hold (a growth along a smooth body) and slides less there
     from ..surface.registration import register
 
     scale_, shear_ = _KINDS[kind]
     try:
-        T = register(start, target, scale=False, shear=False, initial=N,
-                     point_to_plane=False, trim=trim)[0]
-        if kind != "rigid":
-            T = register(start, target, scale=scale_, shear=shear_, initial=T,
-                         point_to_plane=False, trim=trim)[0]
-        cands.append(("point", T))
+        cands.append(("point", register(start, target, scale=scale_, shear=shear_, initial=N,
+                                        point_to_plane=False, trim=trim)[0]))
     except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - degenerate input
         pass
-    if kind != "rigid":  # the same fits with the extra freedoms free from the start
-        for name, damping in (("continued", 0.0), ("damped", DAMPING)):
-            T, rounds[name + FREE] = damped_icp(start.vertices, loc, kind, N, damping=damping,
-                                                trim=trim, scale=vox)
-            cands.append((name + FREE, T))
-        try:
-            cands.append(("point" + FREE, register(start, target, scale=scale_, shear=shear_,
-                                                   initial=N, point_to_plane=False,
-                                                   trim=trim)[0]))
-        except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - degenerate input
-            pass
     scores = [_score(start.transform(T), target, loc) / vox for _, T in cands]
     rep: dict = {"voxel_um": vox, "voxel_from": context.voxel_from, "fail_voxels": POSE_FAIL,
                  "continued_voxels": float(min(scores)), "rounds": rounds}
@@ -450,8 +377,8 @@ def follow_pose(start: Mesh, target: Mesh, kind: str, context: FrameContext, *,
             rep["search_failed"] = str(exc)
             found = []
         for C in found:  # each refined like the continued pose (the affine part too)
-            C = coarse_to_fine_icp(start.vertices, loc, kind, C, damping=0.0, trim=trim,
-                                   scale=vox, iterations=20)[0]
+            C = damped_icp(start.vertices, loc, kind, C, damping=0.0, trim=trim, scale=vox,
+                           iterations=20)[0]
             cands.append(("inertia", C))
             scores.append(_score(start.transform(C), target, loc) / vox)
     scores = np.asarray(scores)
@@ -459,11 +386,6 @@ def follow_pose(start: Mesh, target: Mesh, kind: str, context: FrameContext, *,
     best = float(scores.min())
     # near ties: the surfaces cannot tell these apart (a roll of a nearly round body)
     tied = np.flatnonzero(scores <= TIE_RATIO * best + POSE_TIE)
-    free = np.array([name.endswith(FREE) for name, _ in cands])
-    if context.pattern is None and not free[tied].all():
-        # no image to tell them apart: the free fits' extra freedoms count only where they
-        # fit clearly better than every rigid-first fit (none of those tied with the best)
-        tied = tied[~free[tied]]
     mismatch = None
     if len(tied) > 1 and context.pattern is not None:
         mismatch = _mismatches([start.transform(cands[i][1]) for i in tied], loc, context)
