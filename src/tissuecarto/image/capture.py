@@ -27,7 +27,7 @@ from scipy.spatial.transform import Rotation
 from ..core.geometry import SurfaceLocator
 from ..core.mesh import Mesh
 
-__all__ = ["rigid_fit", "rotation_search", "surface_mismatch"]
+__all__ = ["rotation_search", "surface_mismatch"]
 
 #: Layers along the normal where the pattern is sampled (working-grid voxels).
 LAYERS = (-2.0, -1.0, 0.0, 1.0, 2.0)
@@ -96,27 +96,6 @@ def surface_mismatch(reference: Mesh, ref_image: np.ndarray, ref_origin: np.ndar
         return 1.0 if den <= 0 else round(1.0 - float(a @ b) / den, 9)
 
     return score
-
-
-def rigid_fit(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The rotation and translation that best fit ``source`` (n, 3) onto ``target`` (n, 3),
-    least squares (Kabsch): ``(moved (n, 3), rotation (3, 3))``, ``moved = source`` turned
-    about its centroid by ``rotation`` and put on ``target``'s centroid.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> x = np.random.default_rng(0).normal(size=(50, 3))
-    >>> rot = Rotation.from_rotvec([0.0, 0.0, 0.5]).as_matrix()
-    >>> moved, r = rigid_fit(x, x @ rot.T + 1.0)
-    >>> bool(np.allclose(r, rot)), bool(np.allclose(moved, x @ rot.T + 1.0))
-    (True, True)
-    """
-    cs, ct = source.mean(axis=0), target.mean(axis=0)
-    u, _, vt = np.linalg.svd((source - cs).T @ (target - ct))
-    d = np.sign(np.linalg.det(u @ vt))
-    rot = (u @ np.diag([1.0, 1.0, d]) @ vt).T
-    return (source - cs) @ rot.T + ct, rot
 
 
 def _axes(points: np.ndarray) -> np.ndarray:

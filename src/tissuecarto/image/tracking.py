@@ -303,14 +303,17 @@ def track_in_volume(mesh: Mesh, volume, reference: Mesh, reference_volume,
         # a global step first: the rigid turn of the wrap that best matches the reference's
         # surface pattern (a slide of more than the flow's capture range, e.g. a roll that
         # arrived in one frame), adopted only when it clearly lowers the mismatch
-        from .capture import rigid_fit, rotation_search, surface_mismatch
+        from ..surface.registration import procrustes
+        from .capture import rotation_search, surface_mismatch
 
         # scored on at most SEARCH_VERTICES vertices, spread over the wrap
         index = np.arange(0, len(x_ref), max(1, -(-len(x_ref) // SEARCH_VERTICES)))
         score = surface_mismatch(reference, ref_img, origin, cur_img, lo_m, h, index)
         # two bases: the start itself (its own shape) and the reference rigidly fitted onto
         # it (the reference's shape, where the start was put on the surface from a wrong pose)
-        fitted, rot = rigid_fit(x_ref, x_start)
+        T = procrustes(x_ref, x_start, scale=False)
+        rot = T[:3, :3]
+        fitted = x_ref @ rot.T + T[:3, 3]
         n_ref = reference.vertex_normals
         same = np.array_equal(np.asarray(mesh.faces), np.asarray(reference.faces))
         bases = [x_start, fitted]
