@@ -21,20 +21,33 @@ def turning_sphere():
                            voxel_size=(1.0, 1.0, 1.0), seed=3)
 
 
-def _errors(mv, mesh):
+def _truth(mv):
+    """(n, 3) µm: where frame 1 really has the keyframe's vertices' material."""
     key = mv.meshes[0]
-    truth = mv.positions(mv.material_points(key.vertices, 0), 1)
-    return np.linalg.norm(mesh.vertices - truth, axis=1)
+    return mv.positions(mv.material_points(key.vertices, 0), 1)
+
+
+def _errors(mv, mesh):
+    return np.linalg.norm(mesh.vertices - _truth(mv), axis=1)
+
+
+def _volumes(mv):
+    return [Volume(v, tuple(mv.voxel_size)) for v in mv.volumes]
+
+
+def _on_surface(mesh, target):
+    """The best geometric wrap: ``mesh``'s vertices put on ``target`` (nearest points)."""
+    return mesh.with_vertices(SurfaceLocator(target.vertices, target.faces).query(
+        mesh.vertices)[2])
 
 
 def test_tracking_follows_a_turn_that_the_surface_cannot_show(turning_sphere):
     mv = turning_sphere
     key = mv.meshes[0]
-    vols = [Volume(v, tuple(mv.voxel_size)) for v in mv.volumes]
+    vols = _volumes(mv)
     target = mv.reference_mesh(1)
     # the best geometric wrap: the keyframe itself, on the (unchanged) surface
-    start = key.with_vertices(SurfaceLocator(target.vertices, target.faces).query(
-        key.vertices)[2])
+    start = _on_surface(key, target)
     err0 = _errors(mv, start)
     out, rep = track_in_volume(start, vols[1], key, vols[0], target)
     err1 = _errors(mv, out)
@@ -71,7 +84,7 @@ def test_tracking_keeps_a_right_wrap_and_refuses_a_worse_one(turning_sphere):
 def test_a_big_volume_is_tracked_on_a_coarser_grid(turning_sphere):
     mv = turning_sphere
     key = mv.meshes[0]
-    vols = [Volume(v, tuple(mv.voxel_size)) for v in mv.volumes]
+    vols = _volumes(mv)
     target = mv.reference_mesh(1)
     out, rep = track_in_volume(key, vols[1], key, vols[0], target, max_voxels=60_000)
     assert rep["spacing_um"] > 1.5 and np.prod(rep["grid"]) <= 60_000
@@ -99,11 +112,10 @@ def _roll_px(a, b, grid=256):
 def test_a_slide_of_20_px_in_one_frame_is_captured(rolling_ellipsoid):
     mv = rolling_ellipsoid
     key = mv.meshes[0]
-    vols = [Volume(v, tuple(mv.voxel_size)) for v in mv.volumes]
+    vols = _volumes(mv)
     target = mv.reference_mesh(1)
-    start = key.with_vertices(SurfaceLocator(target.vertices, target.faces).query(
-        key.vertices)[2])
-    truth = mv.positions(mv.material_points(key.vertices, 0), 1)
+    start = _on_surface(key, target)
+    truth = _truth(mv)
     centre = key.vertices.mean(axis=0)
     # the warm start is the whole slide away: >= 20 px on the map (measured 21.3)
     assert np.median(_roll_px(start.vertices - centre, truth - centre)) >= 20.0
@@ -138,10 +150,9 @@ def test_tracking_follows_a_turn_in_an_anisotropic_real_stack():
     # about z is almost invisible to the surface, only the cell outlines show it
     mv = truth.truth_movie("turn", n_frames=2, rate=6.0, volume=vol, voxel_size=vs,
                            long_axis=1, pad=(3, 8, 8))
-    vols = [Volume(v, tuple(mv.voxel_size)) for v in mv.volumes]
+    vols = _volumes(mv)
     key, target = mv.keyframe, mv.meshes[1]
-    start = key.with_vertices(SurfaceLocator(target.vertices, target.faces).query(
-        key.vertices)[2])
+    start = _on_surface(key, target)
     true = mv.forward(key.vertices, 1)
     err0 = np.linalg.norm(start.vertices - true, axis=1)
     out, rep = track_in_volume(start, vols[1], key, vols[0], target)
